@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -39,6 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch._higher_order_ops.associative_scan import associative_scan
 
 __all__ = ["Config", "PRESETS", "Grid", "Channel", "SolverError", "laminar_profile",
            "save_field", "load_field", "read_cans", "write_cans", "tile_field", "regrid_z"]
@@ -75,7 +77,10 @@ class Config:
     dt: float = 0.0085          # fixed time step (paper: 0.0085, 50 steps per actuation)
     det_index: int = 20         # detection plane, CaNS 1-based index k: u at zc[k-1], w at zf[k]
     implicit_z: bool = True     # Crank-Nicolson wall-normal diffusion (paper's build); False = explicit
-    poisson: str = "eig"        # z-direction Poisson solve: 'eig' (dense eigen-basis matmul) or 'thomas'
+    poisson: str = "eig"        # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
+                                # (loop over z) or 'scan' (Thomas as associative scans; compiled on CUDA)
+    cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
+                                # (matmul); 'auto' = band when compiled, dense in eager CPU runs
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
@@ -99,10 +104,12 @@ class Config:
             raise SolverError("lengths, re_b and dt must be positive")
         if not 1 <= self.det_index <= self.nz - 1:
             raise SolverError(f"det_index={self.det_index} outside 1..{self.nz - 1}")
-        if self.poisson not in ("eig", "thomas"):
-            raise SolverError(f"poisson='{self.poisson}': choose 'eig' or 'thomas'")
+        if self.poisson not in ("eig", "thomas", "scan"):
+            raise SolverError(f"poisson='{self.poisson}': choose 'eig', 'thomas' or 'scan'")
         if self.gr < 0:
             raise SolverError("gr must be >= 0")
+        if self.cn_solve not in ("auto", "band", "dense"):
+            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band' or 'dense'")
 
 
 # ----------------------------------------------------------------------------------
@@ -276,53 +283,145 @@ def predictor(u, v, w, p, ru, rv, rw, ruo, rvo, rwo, du, dv, dw, c, f1, f2, f12,
     return us, vs, ws
 
 
-def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, explicit_z: bool):
-    """momentum_rhs + predictor in one function, so the compiler fuses them and the
-    wall-normal diffusion terms never reach memory. Returns (us, vs, ws, ru, rv, rw)."""
+def band_matrix(M: np.ndarray, b: int) -> np.ndarray:
+    """Diagonals of M as C[j, k] = M[k, k + j - b], j = 0..2b (zero outside the matrix)."""
+    n = M.shape[0]
+    C = np.zeros((2 * b + 1, n))
+    for j in range(2 * b + 1):
+        off = j - b
+        k = np.arange(max(0, -off), min(n, n - off))
+        C[j, k] = M[k, k + off]
+    return C
+
+
+def band_width(Ms, eps: float) -> int:
+    """Smallest half-bandwidth b whose dropped entries sum to <= eps/8 in every row of every M:
+    (I - cA)^-1 decays geometrically off the diagonal, so the truncation is exact to round-off."""
+    n = Ms[0].shape[0]
+    i, j = np.indices((n, n))
+    for b in range(n):
+        if all(np.where(np.abs(i - j) > b, np.abs(M), 0.0).sum(axis=1).max() <= eps / 8 for M in Ms):
+            return b
+    return n - 1
+
+
+def _from_band(C: np.ndarray) -> np.ndarray:
+    b, n = (C.shape[0] - 1) // 2, C.shape[1]
+    M = np.zeros((n, n))
+    for j in range(2 * b + 1):
+        k = np.arange(max(0, b - j), min(n, n + b - j))
+        M[k, k + j - b] = C[j, k]
+    return M
+
+
+def apply_band(C, a):
+    """sum_j C[j] * a[k + j - b] in z: a (2b+1)-point stencil, fused by the compiler into one
+    memory-bound pass instead of a compute-bound dense (Nz x Nz) matmul."""
+    b = (C.shape[0] - 1) // 2
+    n = a.shape[1]
+    ap = torch.nn.functional.pad(a, (0, 0, 0, 0, b, b))
+    out = C[b] * a
+    for j in range(2 * b + 1):
+        if j != b:
+            out = out + C[j] * ap[:, j:j + n]
+    return out
+
+
+def rk_predictor(u, v, w, p, ww, ru_b, rv_b, rw_b, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
+    """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
+    function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
+    The new explicit right-hand sides overwrite ru_b, rv_b, rw_b (the previous substep's, read
+    here pointwise); in the first substep (rho = 0) they are not read, so stale values (NaN of a
+    reset flow) cannot leak in. Returns (us, vs, ws, float64 plane sums of u* before the z-solve)."""
     ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
-    us, vs, ws = predictor(u, v, w, p, ru, rv, rw, ruo, rvo, rwo, du, dv, dw, c, f1, f2, f12, half)
-    # the plane sums for the bulk forcing, fused into the same pass (float64 accumulation)
-    return us, vs, ws, ru, rv, rw, us.sum(dim=(-2, -1), dtype=torch.float64)
+    ro = (0.0, 0.0, 0.0) if first else (ru_b, rv_b, rw_b)
+    us, vs, ws = predictor(u, v, w, p, ru, rv, rw, *ro, du, dv, dw, c, f1, f2, f12, half)
+    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)    # for U_b, float64 accumulation
+    if cn is not None:
+        Cu, Cw, gw = cn
+        us, vs = apply_band(Cu, us), apply_band(Cu, vs)
+        ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
+    ru_b.copy_(ru)
+    rv_b.copy_(rv)
+    rw_b.copy_(rw)
+    return us, vs, ws, us_sum
 
 
-def divergence(u, v, w, ww, c):
-    """Discrete divergence at cell centres (CaNS fillps.f90)."""
+def divergence(u, v, w, ww, c, scale=1.0):
+    """Discrete divergence at cell centres (CaNS fillps.f90), times scale."""
     return (c["dxi"] * (u - _xm(u)) + c["dyi"] * (v - _ym(v))
-            + c["dzfi"] * (w - _zm_w(w, ww)))
+            + c["dzfi"] * (w - _zm_w(w, ww))) * scale
 
 
-def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, implicit: bool = True):
+def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: bool = True):
     """Projection u = u* - f12 grad(phi), the uniform body force's velocity increment
     forcing*g_u(z), and the pressure update p += phi - (nu f12/2) D_z phi (CaNS
-    correc.f90, updatep.f90). Also returns, fused into the same pass, the float64 plane
-    sums of the new u (for U_b) and the max of |u|/dx + |v|/dy + |w|/dz (for the CFL)."""
+    correc.f90, updatep.f90), written in place into u, v, w, p (the state buffers: no copies,
+    and a CUDA graph's outputs are its inputs). Returns, fused into the same pass, the float64
+    plane sums of the new u (for U_b) and the max of |u|/dx + |v|/dy + |w|/dz (for the CFL)."""
     dxi, dyi, dzci, dzfi = c["dxi"], c["dyi"], c["dzci"], c["dzfi"]
     dphz = torch.cat([phi[:, 1:] - phi[:, :-1], torch.zeros_like(phi[:, :1])], dim=1)
-    u = us - f12 * dxi * (_xp(phi) - phi) + forcing.view(-1, 1, 1, 1) * gu
-    v = vs - f12 * dyi * (_yp(phi) - phi)
-    w = ws - f12 * dzci * dphz * c["wmask"]
+    un = us - f12 * dxi * (_xp(phi) - phi) + forcing.view(-1, 1, 1, 1) * gu
+    vn = vs - f12 * dyi * (_yp(phi) - phi)
+    wn = ws - f12 * dzci * dphz * c["wmask"]
     if implicit:
         flux = dphz * dzci                            # zero flux at the wall and the top
         lap = dzfi * (flux - torch.cat([torch.zeros_like(flux[:, :1]), flux[:, :-1]], dim=1))
-        p = p + phi - cdiff * lap
+        pn = p + phi - cdiff * lap
     else:
-        p = p + phi
-    speed = (u.abs() * dxi + v.abs() * dyi + w.abs() * dzci).amax(dim=(1, 2, 3))
-    return u, v, w, p, u.sum(dim=(-2, -1), dtype=torch.float64), speed
+        pn = p + phi
+    speed = (un.abs() * dxi + vn.abs() * dyi + wn.abs() * dzci).amax(dim=(1, 2, 3))
+    u_sum = un.sum(dim=(-2, -1), dtype=torch.float64)
+    u.copy_(un)
+    v.copy_(vn)
+    w.copy_(wn)
+    p.copy_(pn)
+    return u_sum, speed
 
 
 # ----------------------------------------------------------------------------------
 # Poisson solver: FFT in x, y (modified wavenumbers); direct solve in z
 # ----------------------------------------------------------------------------------
+def _linrec(x, y):
+    """Composition of the affine maps s -> a s + b (x first): associative."""
+    return x[0] * y[0], x[1] * y[0] + y[1]
+
+
+def _thomas_scan(fh, sa, sb, sc, wz, mode: str):
+    """Thomas for every wavenumber pair: forward y_k = sa_k y_k-1 + sb_k f_k, backward
+    x_k = sc_k x_k+1 + y_k, both as associative scans over z (dim 1) of (B, Nz, Ny, Nx/2+1, 2)."""
+    shape = fh.shape
+    _, y = associative_scan(_linrec, (sa.expand(shape), sb * fh), dim=1, combine_mode=mode)
+    _, x = associative_scan(_linrec, (sc.expand(shape), y), dim=1, reverse=True, combine_mode=mode)
+    # the (0, 0) mode was pinned at phi[0] = 0: move it to zero volume mean
+    m = (x[:, :, 0, 0, :] * wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
+    corr = torch.zeros_like(x[:, :1])
+    corr[:, :, 0, 0, :] = m
+    return x - corr
+
+
+def zmatmul(M, a):
+    """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
+    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies)."""
+    B, n = a.shape[0], a.shape[1]
+    a2 = a.reshape(B, n, -1)
+    if B == 1:
+        return torch.mm(M, a2[0]).view_as(a)
+    return torch.bmm(M.expand(B, n, n), a2).view_as(a)
+
+
 class Poisson:
     """Solves D_xx phi + D_yy phi + D_zz phi = f with periodic x, y and homogeneous
     Neumann z; the mean (the null space) is set to zero volume-weighted mean.
 
     'eig': D_zz = V diag(lam) V^-1 (from the symmetric form D^1/2 L D^-1/2), applied as
     two dense (Nz x Nz) matmuls in physical space around an FFT + pointwise division.
-    'thomas': tridiagonal solve per wavenumber pair, a loop over z (reference path)."""
+    'thomas': tridiagonal solve per wavenumber pair, a loop over z (reference path).
+    'scan': the same Thomas sweeps written as two linear recurrences (y_k = a_k y_k-1 + b_k)
+    and evaluated by a parallel associative scan, which torch.compile turns into one
+    memory-bound kernel per sweep on the GPU (eager elsewhere)."""
 
-    def __init__(self, grid: Grid, device, dtype, method: str = "eig"):
+    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False):
         cfg = grid.cfg
         self.method, self.nx, self.ny, self.nz = method, cfg.nx, cfg.ny, cfg.nz
         kx = np.arange(cfg.nx // 2 + 1)
@@ -367,14 +466,26 @@ class Poisson:
             t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
             self.lo, self.cp, self.deni = t(lo3), t(cp), t(1.0 / den)
             self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
+            if method == "scan":
+                deni = 1.0 / den
+                deni[0, 0, 0] = 0.0                     # the pinned row: phi[0] of the (0,0) mode = 0
+                # (..., 1) so they broadcast over the real/imaginary pair
+                self.sa, self.sb, self.sc = t(-deni * lo3)[..., None], t(deni)[..., None], t(-cp)[..., None]
+                pointwise = compiled and torch.device(device).type == "cuda"
+                fn = functools.partial(_thomas_scan, mode="pointwise" if pointwise else "generic")
+                self._scan = torch.compile(fn, dynamic=False) if pointwise else fn
 
     def solve(self, f):
         B, n = f.shape[0], self.nz
         if self.method == "eig":
-            g = torch.matmul(self.Vi, f.reshape(B, n, -1)).view_as(f)
+            g = zmatmul(self.Vi, f)
             gh = torch.fft.rfft2(g) * self.inv
             g = torch.fft.irfft2(gh, s=(self.ny, self.nx))
-            return torch.matmul(self.V, g.reshape(B, n, -1)).view_as(f)
+            return zmatmul(self.V, g)
+        if self.method == "scan":
+            fh = torch.view_as_real(torch.fft.rfft2(f))
+            ph = self._scan(fh, self.sa, self.sb, self.sc, self.wz)
+            return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx))
         fh = torch.fft.rfft2(f)
         fh[:, 0, 0, 0] = 0.0
         y = [None] * n
@@ -429,28 +540,38 @@ class Channel:
             wmask=col(np.r_[np.ones(n - 1), 0.0]),
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        self.poisson = Poisson(g, self.device, dtype, cfg.poisson)
+        self.poisson = Poisson(g, self.device, dtype, cfg.poisson, compiled=self.use_compile)
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
         # and the wall-velocity profile g_w = c M b for w
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
+        cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
+        Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
+        mode = cfg.cn_solve if cfg.cn_solve != "auto" else ("band" if self.use_compile else "dense")
+        self.cn_mode = mode if cfg.implicit_z else "explicit"
+        self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) if mode == "band" else None
         self.rk = []
-        for gam, rho in zip(RK_GAMMA, RK_RHO):
+        for (gam, rho), cd, (Mu, Mw) in zip(zip(RK_GAMMA, RK_RHO), cds, Ms):
             f12 = (gam + rho) * cfg.dt
-            cd = 0.5 * cfg.nu * f12 if cfg.implicit_z else 0.0
-            Mu = np.linalg.inv(np.eye(n) - cd * Au)
-            Mw = np.linalg.inv(np.eye(n) - cd * Aw)
+            if self.cn_band is not None:
+                # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
+                Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
+                Mu, Mw = _from_band(Cu), _from_band(Cw)
             gu = Mu.sum(axis=1)
             # the coefficients are 0-d tensors, not Python floats, so one compiled graph
             # serves all three substeps instead of one specialisation each
-            self.rk.append(dict(
-                f1=t(gam * cfg.dt), f2=t(rho * cfg.dt), f12=t(f12),
+            s = dict(
+                f1=t(gam * cfg.dt), f2=t(rho * cfg.dt), f12=t(f12), f12i=t(1.0 / f12),
                 half=t(0.5 * f12 if cfg.implicit_z else 0.0), cdiff=t(cd),
                 Mu=t(Mu), Mw=t(Mw), gu=col(gu), gw=col(cd * Mw @ bw),
                 wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=self.device),
-                gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz)))
+                gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), cn=None)
+            if self.cn_band is not None:
+                s["cn"] = (t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
+            self.rk.append(s)
         shape = (batch, n, cfg.ny, cfg.nx)
         z = lambda: torch.zeros(shape, device=self.device, dtype=dtype)
         self.u, self.v, self.w, self.p = z(), z(), z(), z()
+        self._r = (z(), z(), z())                      # explicit RHS of the previous substep
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
         self._scal = torch.zeros((batch, len(SCALARS)), device=self.device, dtype=torch.float64)
         self._ub = torch.ones(batch, device=self.device, dtype=torch.float64)   # U_b of the state
@@ -506,10 +627,9 @@ class Channel:
         """Make (u, v, w) discretely divergence-free (pressure untouched)."""
         phi = self.poisson.solve(divergence(self.u, self.v, self.w, self.ww, self.c))
         z = torch.zeros(self.B, device=self.device, dtype=self.dtype)
-        u, v, w, _, _, _ = correct(self.u, self.v, self.w, self.p, phi, 0.0, z, self.c, 1.0, 0.0,
-                                   implicit=False)
-        for a, b in ((self.u, u), (self.v, v), (self.w, w)):
-            a.copy_(b)                                  # in place: the buffers may be graph inputs
+        # in place (the buffers may be graph inputs); the pressure update goes to a scratch copy
+        correct(self.u, self.v, self.w, self.p.clone(), phi, 0.0, z, self.c, 1.0, 0.0,
+                self.u, self.v, self.w, implicit=False)
         self.refresh()
 
     def _hold_bulk(self):
@@ -538,8 +658,8 @@ class Channel:
         self.ww.copy_(ww - mean.to(self.dtype).view(-1, 1, 1))
 
     # ---- time stepping ----------------------------------------------------------------
-    def _substep(self, s, ruo, rvo, rwo):
-        """One RK3 substep; returns the new explicit RHS and the bulk increment f12*F
+    def _substep(self, s):
+        """One RK3 substep, in place; returns the bulk increment f12*F
         (float64, (B,)) that counts as pressure gradient."""
         c, cfg = self.c, self.cfg
         # In float32, adding the (nearly uniform) forcing increment to values of one binade
@@ -548,31 +668,27 @@ class Channel:
         # dominate dp/dx per step (the CaNS single-precision issue), so it is not counted.
         defect = self._ub - 1.0                          # U_b measured when this state was made
         u, v, w, p, ww = self.u, self.v, self.w, self.p, self.ww
-        us, vs, ws, ru, rv, rw, us_sum = self._pred(u, v, w, p, ww, ruo, rvo, rwo, c, s["f1"], s["f2"],
-                                                    s["f12"], s["half"], not cfg.implicit_z)
+        us, vs, ws, us_sum = self._pred(u, v, w, p, ww, *self._r, c, s["f1"], s["f2"], s["f12"], s["half"],
+                                        s["cn"], not cfg.implicit_z, s["first"])
         # U_b after the implicit solve, from the plane means before it (M acts in z only):
-        # float64 and free of the matmul's float32 rounding
+        # float64 and free of the solve's float32 rounding
         ub = (us_sum / (cfg.nx * cfg.ny)) @ s["wbulk"]
-        if cfg.implicit_z:
-            B, n = self.B, cfg.nz
-            us = torch.matmul(s["Mu"], us.reshape(B, n, -1)).view_as(us)
-            vs = torch.matmul(s["Mu"], vs.reshape(B, n, -1)).view_as(vs)
-            ws = torch.matmul(s["Mw"], ws.reshape(B, n, -1)).view_as(ws) + s["gw"] * ww.unsqueeze(1)
+        if cfg.implicit_z and s["cn"] is None:
+            us, vs = zmatmul(s["Mu"], us), zmatmul(s["Mu"], vs)
+            ws = zmatmul(s["Mw"], ws) + s["gw"] * ww.unsqueeze(1)
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
-        phi = self.poisson.solve(self._div(us, vs, ws, ww, c) / s["f12"])
-        self.u, self.v, self.w, self.p, u_sum, speed = self._corr(
-            us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], cfg.implicit_z)
+        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"]))
+        u_sum, speed = self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"],
+                                  u, v, w, cfg.implicit_z)
         self._ub.copy_((u_sum / (cfg.nx * cfg.ny)) @ self.dzf64 / cfg.lz)   # in place: graph-safe
         self._speed.copy_(speed)
-        return ru, rv, rw, inc + defect
+        return inc + defect
 
     def _step_impl(self):
         force = 0.0
-        ruo = rvo = rwo = 0.0
         for s in self.rk:
-            ruo, rvo, rwo, inc = self._substep(s, ruo, rvo, rwo)
-            force = force + inc
+            force = force + self._substep(s)
         self._update_scalars(-force / self.cfg.dt)
 
     def _update_scalars(self, dpdx):
@@ -602,26 +718,23 @@ class Channel:
     def _graph_step(self):
         if self._graph is None:
             # warm up (compilation, cuFFT plans, cuBLAS handles) on a side stream, then
-            # capture one whole step; the state tensors become static buffers
+            # capture one whole step; the state tensors are the graph's static buffers,
+            # updated in place, so a replay needs no copies
             st = torch.cuda.Stream()
             st.wait_stream(torch.cuda.current_stream())
-            saved = [a.clone() for a in (self.u, self.v, self.w, self.p)]
-            saved_ub = self._ub.clone()
+            bufs = (self.u, self.v, self.w, self.p, self._ub)
+            saved = [a.clone() for a in bufs]
             with torch.cuda.stream(st):
                 for _ in range(3):
                     self._step_impl()
             torch.cuda.current_stream().wait_stream(st)
-            self.u, self.v, self.w, self.p = saved      # the graph's input buffers
-            self._ub.copy_(saved_ub)
+            for a, b in zip(bufs, saved):
+                a.copy_(b)
             g = torch.cuda.CUDAGraph()
             with torch.cuda.graph(g):
                 self._step_impl()
-            self._graph_in, self._graph_out = saved, (self.u, self.v, self.w, self.p)
             self._graph = g
-            self.u, self.v, self.w, self.p = saved
         self._graph.replay()
-        for a, b in zip(self._graph_in, self._graph_out):
-            a.copy_(b)
 
     # ---- diagnostics --------------------------------------------------------------
     def bulk_velocity(self) -> torch.Tensor:

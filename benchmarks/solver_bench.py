@@ -43,11 +43,17 @@ def time_steps(flow, n):
     return s.elapsed_time(e) / n
 
 
+VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolson z-solve)
+    "eager": (False, False, "eig", "dense"), "compile": (True, False, "eig", "band"),
+    "compile+graph": (True, True, "eig", "band"), "graph": (False, True, "eig", "dense"),
+    "thomas": (True, True, "thomas", "band"), "dense": (True, True, "eig", "dense"),
+    "scan": (True, True, "scan", "band"),
+}
+
+
 def run(preset, dtype, batch, variant, n=60):
-    compile_, graph = {"eager": (False, False), "compile": (True, False), "thomas": (True, True),
-                       "compile+graph": (True, True), "graph": (False, True)}[variant]
-    poisson = "thomas" if variant.endswith("thomas") else "eig"
-    cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson)
+    compile_, graph, poisson, cn = VARIANTS[variant]
+    cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn)
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()
     base = torch.cuda.memory_allocated()
@@ -73,13 +79,16 @@ def main():
     ap.add_argument("--variants", default="eager,compile,compile+graph,thomas",
                     help="comma-separated: eager, compile, compile+graph, graph, thomas")
     ap.add_argument("--profile", action="store_true", help="only profile paper/float32/B=1 kernels")
+    ap.add_argument("--plan", default="", help="explicit rows preset:dtype:batch:variant,... "
+                    "(e.g. paper:float32:1:compile+graph); overrides --quick/--variants")
     a = ap.parse_args()
     if a.profile:
-        cfg = S.Config.preset("paper", cuda_graph=False)
+        cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "eig"))
         flow = S.Channel(cfg, batch=1, device="cuda", dtype=torch.float32)
         flow.init_laminar(noise=0.2, vortices=0.2)
         flow.advance(5)
         torch.cuda.synchronize()
+        print(f"Crank-Nicolson z-solve: {flow.cn_mode} (half-bandwidth {flow.cn_band})")
         with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
             flow.advance(10)
             torch.cuda.synchronize()
@@ -111,6 +120,9 @@ def main():
                     if (preset, dtype) != ("paper", torch.float32) and v not in ("eager", "compile+graph"):
                         continue
                     plan.append((preset, dtype, B, v))
+    if a.plan:
+        dt = {"float32": torch.float32, "float64": torch.float64}
+        plan = [(p, dt[d], int(b), v) for p, d, b, v in (row.split(":") for row in a.plan.split(","))]
     for preset, dtype, B, v in plan:
                     t0 = time.time()
                     try:

@@ -377,6 +377,7 @@ def test_opposition_every_step_resenses_inside_the_interval(inputs, run_dir, tmp
     out = tmp_path / "opp1"
     assert E.main(argv(inputs, out, "--opposition-every", "1", "--cases", "noctrl,opposition")) == 0
     a, b = summary(run_dir)["cases"], summary(out)["cases"]
-    assert a["noctrl"]["dpdx_mean"] == b["noctrl"]["dpdx_mean"]
-    assert a["opposition"]["dpdx_mean"] != b["opposition"]["dpdx_mean"]
+    # the same per-step values; only the batch-shaped time means may round differently (1 ulp)
+    assert a["noctrl"]["dpdx_mean"] == pytest.approx(b["noctrl"]["dpdx_mean"], rel=1e-13, abs=0)
+    assert abs(a["opposition"]["dpdx_mean"] / b["opposition"]["dpdx_mean"] - 1) > 1e-6
     assert E.main(argv(inputs, tmp_path / "bad", "--opposition-every", "3")) == 2   # does not divide

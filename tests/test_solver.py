@@ -120,8 +120,8 @@ def test_divergence_free_after_every_substep_with_transpiration():
     corr = f._corr
 
     def spy(*args):
-        out = corr(*args)
-        divs.append(S.divergence(out[0], out[1], out[2], f.ww, f.c).abs().max().item())
+        out = corr(*args)                                # writes the new state in place
+        divs.append(S.divergence(f.u, f.v, f.w, f.ww, f.c).abs().max().item())
         return out
 
     f._corr = spy
@@ -337,3 +337,48 @@ def test_cli_resume_equals_uninterrupted(tmp_path):
     assert sa["dpdx_mean"] == sb["dpdx_mean"]
     pa, pb = np.load(tmp_path / "a" / "profiles.npz"), np.load(tmp_path / "b" / "profiles.npz")
     assert np.array_equal(pa["uu"], pb["uu"]) and np.array_equal(pa["U"], pb["U"])
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 2e-6)])
+def test_banded_crank_nicolson_equals_dense(dtype, tol):
+    """The GPU path's truncated-band CN inverse is the dense inverse to round-off."""
+    cfg = small(nz=40, gr=1.8, dt=0.0085)
+    out = []
+    for mode in ("band", "dense"):
+        f = random_flow(S.Config(**{**cfg.__dict__, "cn_solve": mode}), batch=2, seed=8, dtype=dtype)
+        f.set_wall_velocity(random_wall(cfg, batch=2))
+        f.advance(10)
+        out.append((f.u.double().clone(), f.w.double().clone(), f.pop_log()["dpdx"]))
+    assert f.cn_mode == "dense" and 2 <= S.band_width(  # the band really is narrower than the matrix
+        [np.linalg.inv(np.eye(40) - 1e-6 * S.Grid(cfg).lap_centre("dirichlet"))], 2.2e-16) < 39
+    for a, b in zip(out[0], out[1]):
+        assert (a - b).abs().max() < tol * max(1.0, float(b.abs().max())), (a - b).abs().max()
+
+
+def test_reset_member_after_blowup_is_clean():
+    """State buffers are updated in place: a blown-up member, reloaded, evolves exactly as a fresh
+    flow (nothing stale, e.g. the previous substep's right-hand side, leaks in)."""
+    cfg = small(cn_solve="band")
+    f = random_flow(cfg, batch=2, seed=4)
+    good = {k: getattr(f, k).clone() for k in "uvwp"}
+    f.w[1] += 1e3 * torch.randn_like(f.w[1])
+    f.w[1, -1] = 0
+    f.advance(3)
+    assert not bool(f.healthy[1]) and not torch.isfinite(f.u[1]).all()
+    f.load_state(good)
+    ref = S.Channel(cfg, batch=2)
+    ref.load_state(good)
+    f.advance(3)
+    ref.advance(3)
+    assert torch.equal(f.u, ref.u) and torch.equal(f.p, ref.p)
+
+
+def test_poisson_scan_equals_eig():
+    """The associative-scan Thomas solve (the GPU variant; eager here) equals the eigen-basis one."""
+    cfg = small(nx=8, ny=12, nz=10)
+    g = S.Grid(cfg)
+    f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64)
+    f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 96)
+    a = S.Poisson(g, "cpu", F64, "eig").solve(f)
+    b = S.Poisson(g, "cpu", F64, "scan").solve(f)
+    assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
