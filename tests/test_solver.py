@@ -382,3 +382,18 @@ def test_poisson_scan_equals_eig():
     a = S.Poisson(g, "cpu", F64, "eig").solve(f)
     b = S.Poisson(g, "cpu", F64, "scan").solve(f)
     assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
+
+
+def test_compiled_path_equals_eager():
+    """The GPU code path (torch.compile'd fused stencils, banded CN, in-place state updates),
+    compiled here for the CPU, computes the eager flow to round-off."""
+    cfg = small(nz=24, dt=0.0085)
+    out = []
+    for comp in (False, True):
+        f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=9)
+        f.set_wall_velocity(random_wall(cfg, batch=2))
+        f.advance(3)
+        out.append((f.u.clone(), f.p.clone(), f.pop_log()["dpdx"]))
+    assert f.cn_mode == "band"
+    for a, b in zip(*out):
+        assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
