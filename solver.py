@@ -80,7 +80,7 @@ class Config:
     poisson: str = "eig"        # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
                                 # (loop over z) or 'scan' (Thomas as associative scans; compiled on CUDA)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
-                                # (matmul); 'auto' = band when compiled, dense in eager CPU runs
+                                # (matmul); 'auto' = band for compiled CPU runs, dense on CUDA and eager
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
@@ -327,24 +327,20 @@ def apply_band(C, a):
     return out
 
 
-def rk_predictor(u, v, w, p, ww, ru_b, rv_b, rw_b, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
+def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
     """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
-    The new explicit right-hand sides overwrite ru_b, rv_b, rw_b (the previous substep's, read
-    here pointwise); in the first substep (rho = 0) they are not read, so stale values (NaN of a
-    reset flow) cannot leak in. Returns (us, vs, ws, float64 plane sums of u* before the z-solve)."""
+    In the first substep (rho = 0) the previous right-hand sides are not read at all.
+    Returns (us, vs, ws, ru, rv, rw, float64 plane sums of u* before the z-solve)."""
     ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
-    ro = (0.0, 0.0, 0.0) if first else (ru_b, rv_b, rw_b)
+    ro = (0.0, 0.0, 0.0) if first else (ruo, rvo, rwo)
     us, vs, ws = predictor(u, v, w, p, ru, rv, rw, *ro, du, dv, dw, c, f1, f2, f12, half)
     us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)    # for U_b, float64 accumulation
     if cn is not None:
         Cu, Cw, gw = cn
         us, vs = apply_band(Cu, us), apply_band(Cu, vs)
         ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
-    ru_b.copy_(ru)
-    rv_b.copy_(rv)
-    rw_b.copy_(rw)
-    return us, vs, ws, us_sum
+    return us, vs, ws, ru, rv, rw, us_sum
 
 
 def divergence(u, v, w, ww, c, scale=1.0):
@@ -357,8 +353,7 @@ def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: b
     """Projection u = u* - f12 grad(phi), the uniform body force's velocity increment
     forcing*g_u(z), and the pressure update p += phi - (nu f12/2) D_z phi (CaNS
     correc.f90, updatep.f90), written in place into u, v, w, p (the state buffers: no copies,
-    and a CUDA graph's outputs are its inputs). Returns, fused into the same pass, the float64
-    plane sums of the new u (for U_b) and the max of |u|/dx + |v|/dy + |w|/dz (for the CFL)."""
+    and a CUDA graph's outputs are its inputs)."""
     dxi, dyi, dzci, dzfi = c["dxi"], c["dyi"], c["dzci"], c["dzfi"]
     dphz = torch.cat([phi[:, 1:] - phi[:, :-1], torch.zeros_like(phi[:, :1])], dim=1)
     un = us - f12 * dxi * (_xp(phi) - phi) + forcing.view(-1, 1, 1, 1) * gu
@@ -370,18 +365,17 @@ def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: b
         pn = p + phi - cdiff * lap
     else:
         pn = p + phi
-    speed = (un.abs() * dxi + vn.abs() * dyi + wn.abs() * dzci).amax(dim=(1, 2, 3))
-    u_sum = un.sum(dim=(-2, -1), dtype=torch.float64)
     u.copy_(un)
     v.copy_(vn)
     w.copy_(wn)
     p.copy_(pn)
-    return u_sum, speed
 
 
-# ----------------------------------------------------------------------------------
-# Poisson solver: FFT in x, y (modified wavenumbers); direct solve in z
-# ----------------------------------------------------------------------------------
+def max_speed(u, v, w, c):
+    """max of |u|/dx + |v|/dy + |w|/dz per flow (the convective CFL / dt)."""
+    return (u.abs() * c["dxi"] + v.abs() * c["dyi"] + w.abs() * c["dzci"]).amax(dim=(1, 2, 3))
+
+
 def _linrec(x, y):
     """Composition of the affine maps s -> a s + b (x first): associative."""
     return x[0] * y[0], x[1] * y[0] + y[1]
@@ -444,6 +438,7 @@ class Poisson:
             den[k0, 0, 0] = 1.0
             inv = 1.0 / den
             inv[k0, 0, 0] = 0.0                         # null space -> zero volume mean
+            inv /= cfg.nx * cfg.ny                      # the inverse FFT's 1/N, saving it a pass
             self.V = torch.tensor(V, dtype=rdtype, device=device)
             self.Vi = torch.tensor(Vi, dtype=rdtype, device=device)
             self.inv = torch.tensor(inv, dtype=rdtype, device=device)
@@ -480,7 +475,7 @@ class Poisson:
         if self.method == "eig":
             g = zmatmul(self.Vi, f)
             gh = torch.fft.rfft2(g) * self.inv
-            g = torch.fft.irfft2(gh, s=(self.ny, self.nx))
+            g = torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward")   # unscaled: 1/N is in inv
             return zmatmul(self.V, g)
         if self.method == "scan":
             fh = torch.view_as_real(torch.fft.rfft2(f))
@@ -546,7 +541,10 @@ class Channel:
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
         cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
         Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
-        mode = cfg.cn_solve if cfg.cn_solve != "auto" else ("band" if self.use_compile else "dense")
+        # 'auto': the band where it measured faster (compiled CPU: 23 vs 59 ms/step fp32 mfu); on
+        # the H100 its 2b+1 shifted plane loads are L2-bound and slower than the dense GEMM
+        auto = "band" if self.use_compile and not on_cuda else "dense"
+        mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
         self.cn_mode = mode if cfg.implicit_z else "explicit"
         self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) if mode == "band" else None
         self.rk = []
@@ -571,7 +569,6 @@ class Channel:
         shape = (batch, n, cfg.ny, cfg.nx)
         z = lambda: torch.zeros(shape, device=self.device, dtype=dtype)
         self.u, self.v, self.w, self.p = z(), z(), z(), z()
-        self._r = (z(), z(), z())                      # explicit RHS of the previous substep
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
         self._scal = torch.zeros((batch, len(SCALARS)), device=self.device, dtype=torch.float64)
         self._ub = torch.ones(batch, device=self.device, dtype=torch.float64)   # U_b of the state
@@ -581,7 +578,7 @@ class Channel:
         self.record = True
         self._log: list[torch.Tensor] = []
         self._graph = None
-        self._pred, self._div, self._corr = rk_predictor, divergence, correct
+        self._pred, self._div, self._corr, self._speedf = rk_predictor, divergence, correct, max_speed
         if self.use_compile:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
@@ -589,6 +586,7 @@ class Channel:
             self._pred = torch.compile(rk_predictor, dynamic=False)
             self._div = torch.compile(divergence, dynamic=False)
             self._corr = torch.compile(correct, dynamic=False)
+            self._speedf = torch.compile(max_speed, dynamic=False)
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
@@ -658,9 +656,10 @@ class Channel:
         self.ww.copy_(ww - mean.to(self.dtype).view(-1, 1, 1))
 
     # ---- time stepping ----------------------------------------------------------------
-    def _substep(self, s):
-        """One RK3 substep, in place; returns the bulk increment f12*F
-        (float64, (B,)) that counts as pressure gradient."""
+    def _substep(self, s, r: list):
+        """One RK3 substep, in place; r holds the previous substep's explicit RHS and is
+        replaced by this one's (a list, so the old ones are freed as soon as they are read).
+        Returns the bulk increment f12*F (float64, (B,)) that counts as pressure gradient."""
         c, cfg = self.c, self.cfg
         # In float32, adding the (nearly uniform) forcing increment to values of one binade
         # rounds them all the same way, leaving U_b off by up to ~5e-8; the next substep
@@ -668,27 +667,35 @@ class Channel:
         # dominate dp/dx per step (the CaNS single-precision issue), so it is not counted.
         defect = self._ub - 1.0                          # U_b measured when this state was made
         u, v, w, p, ww = self.u, self.v, self.w, self.p, self.ww
-        us, vs, ws, us_sum = self._pred(u, v, w, p, ww, *self._r, c, s["f1"], s["f2"], s["f12"], s["half"],
-                                        s["cn"], not cfg.implicit_z, s["first"])
+        ro = tuple(r) if r else (None, None, None)
+        r.clear()
+        us, vs, ws, ru, rv, rw, us_sum = self._pred(u, v, w, p, ww, *ro, c, s["f1"], s["f2"], s["f12"], s["half"],
+                                                    s["cn"], not cfg.implicit_z, s["first"])
+        del ro
+        r.extend((ru, rv, rw))
         # U_b after the implicit solve, from the plane means before it (M acts in z only):
-        # float64 and free of the solve's float32 rounding
-        ub = (us_sum / (cfg.nx * cfg.ny)) @ s["wbulk"]
+        # float64 and free of the solve's float32 rounding (elementwise products and sums:
+        # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
+        ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
         if cfg.implicit_z and s["cn"] is None:
-            us, vs = zmatmul(s["Mu"], us), zmatmul(s["Mu"], vs)
+            us = zmatmul(s["Mu"], us)
+            vs = zmatmul(s["Mu"], vs)
             ws = zmatmul(s["Mw"], ws) + s["gw"] * ww.unsqueeze(1)
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
         phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"]))
-        u_sum, speed = self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"],
-                                  u, v, w, cfg.implicit_z)
-        self._ub.copy_((u_sum / (cfg.nx * cfg.ny)) @ self.dzf64 / cfg.lz)   # in place: graph-safe
-        self._speed.copy_(speed)
+        self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w, cfg.implicit_z)
+        del us, vs, ws, phi
+        self._ub.copy_(self.bulk_velocity())             # in place: graph-safe
         return inc + defect
 
     def _step_impl(self):
         force = 0.0
+        r = []
         for s in self.rk:
-            force = force + self._substep(s)
+            force = force + self._substep(s, r)
+        del r
+        self._speed.copy_(self._speedf(self.u, self.v, self.w, self.c))   # CFL of the new state
         self._update_scalars(-force / self.cfg.dt)
 
     def _update_scalars(self, dpdx):
@@ -740,7 +747,7 @@ class Channel:
     def bulk_velocity(self) -> torch.Tensor:
         """U_b per flow (B,), accumulated in float64."""
         m = self.u.mean(dim=(-2, -1), dtype=torch.float64)
-        return (m @ self.dzf64) / self.cfg.lz
+        return (m * self.dzf64).sum(-1) / self.cfg.lz
 
     def max_divergence(self) -> torch.Tensor:
         d = divergence(self.u, self.v, self.w, self.ww, self.c)

@@ -44,10 +44,10 @@ def time_steps(flow, n):
 
 
 VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolson z-solve)
-    "eager": (False, False, "eig", "dense"), "compile": (True, False, "eig", "band"),
-    "compile+graph": (True, True, "eig", "band"), "graph": (False, True, "eig", "dense"),
-    "thomas": (True, True, "thomas", "band"), "dense": (True, True, "eig", "dense"),
-    "scan": (True, True, "scan", "band"),
+    "eager": (False, False, "eig", "auto"), "compile": (True, False, "eig", "auto"),
+    "compile+graph": (True, True, "eig", "auto"), "graph": (False, True, "eig", "auto"),
+    "thomas": (True, True, "thomas", "auto"), "scan": (True, True, "scan", "auto"),
+    "band": (True, True, "eig", "band"), "dense": (True, True, "eig", "dense"),
 }
 
 
