@@ -343,18 +343,23 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
     return us, vs, ws, ru, rv, rw, us_sum
 
 
-def divergence(u, v, w, ww, c, scale=1.0):
-    """Discrete divergence at cell centres (CaNS fillps.f90), times scale."""
+def divergence(u, v, w, ww, c, scale=1.0, gw=None):
+    """Discrete divergence at cell centres (CaNS fillps.f90), times scale; gw: w += gw*w_w
+    first (the implicit solve's wall term, fused here rather than given its own pass)."""
+    if gw is not None:
+        w = w + gw * ww.unsqueeze(1)
     return (c["dxi"] * (u - _xm(u)) + c["dyi"] * (v - _ym(v))
             + c["dzfi"] * (w - _zm_w(w, ww))) * scale
 
 
-def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: bool = True):
+def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: bool = True, gw=None, ww=None):
     """Projection u = u* - f12 grad(phi), the uniform body force's velocity increment
     forcing*g_u(z), and the pressure update p += phi - (nu f12/2) D_z phi (CaNS
     correc.f90, updatep.f90), written in place into u, v, w, p (the state buffers: no copies,
-    and a CUDA graph's outputs are its inputs)."""
+    and a CUDA graph's outputs are its inputs). gw, ww: ws += gw*ww first, as in divergence."""
     dxi, dyi, dzci, dzfi = c["dxi"], c["dyi"], c["dzci"], c["dzfi"]
+    if gw is not None:
+        ws = ws + gw * ww.unsqueeze(1)
     dphz = torch.cat([phi[:, 1:] - phi[:, :-1], torch.zeros_like(phi[:, :1])], dim=1)
     un = us - f12 * dxi * (_xp(phi) - phi) + forcing.view(-1, 1, 1, 1) * gu
     vn = vs - f12 * dyi * (_yp(phi) - phi)
@@ -369,6 +374,11 @@ def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: b
     v.copy_(vn)
     w.copy_(wn)
     p.copy_(pn)
+
+
+def plane_sums(u):
+    """float64 sums over each z-plane (B, Nz), accumulated without a float64 copy of u."""
+    return u.sum(dim=(-2, -1), dtype=torch.float64)
 
 
 def max_speed(u, v, w, c):
@@ -579,6 +589,7 @@ class Channel:
         self._log: list[torch.Tensor] = []
         self._graph = None
         self._pred, self._div, self._corr, self._speedf = rk_predictor, divergence, correct, max_speed
+        self._psum = plane_sums
         if self.use_compile:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
@@ -587,6 +598,7 @@ class Channel:
             self._div = torch.compile(divergence, dynamic=False)
             self._corr = torch.compile(correct, dynamic=False)
             self._speedf = torch.compile(max_speed, dynamic=False)
+            self._psum = torch.compile(plane_sums, dynamic=False)
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
@@ -677,16 +689,20 @@ class Channel:
         # float64 and free of the solve's float32 rounding (elementwise products and sums:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
         ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
+        gw = None
         if cfg.implicit_z and s["cn"] is None:
             us = zmatmul(s["Mu"], us)
             vs = zmatmul(s["Mu"], vs)
-            ws = zmatmul(s["Mw"], ws) + s["gw"] * ww.unsqueeze(1)
+            ws = zmatmul(s["Mw"], ws)
+            gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
-        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"]))
-        self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w, cfg.implicit_z)
+        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw))
+        self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w,
+                   cfg.implicit_z, gw, ww)
         del us, vs, ws, phi
-        self._ub.copy_(self.bulk_velocity())             # in place: graph-safe
+        # U_b of the new state (in place: graph-safe)
+        self._ub.copy_((self._psum(u) * self.dzf64).sum(-1) / (cfg.nx * cfg.ny * cfg.lz))
         return inc + defect
 
     def _step_impl(self):

@@ -60,7 +60,8 @@ def run(preset, dtype, batch, variant, n=60):
     flow = S.Channel(cfg, batch=batch, device="cuda", dtype=dtype)
     flow.init_laminar(noise=0.2, vortices=0.2)
     ms = time_steps(flow, n)
-    peak = torch.cuda.max_memory_allocated() - base
+    peak = torch.cuda.max_memory_allocated() - base     # includes compile/warm-up transients
+    resident = torch.cuda.memory_allocated() - base     # steady state: fields + the graph's pool
     npts = batch * cfg.nx * cfg.ny * cfg.nz
     ok = bool(flow.healthy.all()) and abs(float(flow.bulk_velocity().max()) - 1) < 1e-5
     div = float(flow.max_divergence().max())
@@ -69,6 +70,7 @@ def run(preset, dtype, batch, variant, n=60):
     torch.cuda.empty_cache()
     return dict(preset=preset, dtype=str(dtype).split(".")[-1], batch=batch, variant=variant,
                 ms_per_step=ms, ns_per_point=1e6 * ms / npts, peak_bytes_per_point=peak / npts,
+                resident_bytes_per_point=resident / npts,
                 ok=ok, max_div=div)
 
 
@@ -140,14 +142,15 @@ def main():
     with open(os.path.join(a.out, "bench.json"), "w") as fh:
         json.dump(dict(device=torch.cuda.get_device_name(), torch=torch.__version__,
                        copy_bandwidth=bw, rows=rows), fh, indent=1)
-    print("\n| preset | dtype | B | variant | ms/step | ns/pt/step | peak B/pt | floor ms | ok |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n| preset | dtype | B | variant | ms/step | ns/pt/step | peak B/pt | resident B/pt | floor ms | ok |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "error" in r:
             print(f"| {r['preset']} | {r['dtype']} | {r['batch']} | {r['variant']} | error: {r['error'][:60]} |")
         else:
             print(f"| {r['preset']} | {r['dtype']} | {r['batch']} | {r['variant']} | {r['ms_per_step']:.3f} | "
-                  f"{r['ns_per_point']:.3f} | {r['peak_bytes_per_point']:.1f} | {r['floor_ms']:.3f} | {r['ok']} |")
+                  f"{r['ns_per_point']:.3f} | {r['peak_bytes_per_point']:.1f} | {r['resident_bytes_per_point']:.1f} | "
+                  f"{r['floor_ms']:.3f} | {r['ok']} |")
 
 
 if __name__ == "__main__":
