@@ -80,7 +80,8 @@ class Config:
     poisson: str = "eig"        # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
                                 # (loop over z) or 'scan' (Thomas as associative scans; compiled on CUDA)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
-                                # (matmul); 'auto' = band for compiled CPU runs, dense on CUDA and eager
+                                # (matmul), 'scan' (Thomas as associative scans); 'auto' = band for
+                                # compiled CPU runs, dense on CUDA and eager
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
@@ -108,8 +109,8 @@ class Config:
             raise SolverError(f"poisson='{self.poisson}': choose 'eig', 'thomas' or 'scan'")
         if self.gr < 0:
             raise SolverError("gr must be >= 0")
-        if self.cn_solve not in ("auto", "band", "dense"):
-            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band' or 'dense'")
+        if self.cn_solve not in ("auto", "band", "dense", "scan"):
+            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'dense' or 'scan'")
 
 
 # ----------------------------------------------------------------------------------
@@ -327,6 +328,28 @@ def apply_band(C, a):
     return out
 
 
+def thomas_coefficients(T: np.ndarray):
+    """The Thomas sweeps of a tridiagonal T as two linear recurrences: forward
+    y_k = a_k y_k-1 + b_k r_k, backward x_k = c_k x_k+1 + y_k. Returns (a, b, c)."""
+    n = T.shape[0]
+    lo = np.r_[0.0, np.diag(T, -1)]
+    up = np.r_[np.diag(T, 1), 0.0]
+    den, cp = np.zeros(n), np.zeros(n)
+    for k in range(n):
+        den[k] = T[k, k] - (lo[k] * cp[k - 1] if k else 0.0)
+        cp[k] = up[k] / den[k]
+    return -lo / den, 1.0 / den, -cp
+
+
+def tri_scan(r, a, b, c, mode: str):
+    """Solve T x = r along z (dim 1) for a tridiagonal T constant in x, y, from its
+    thomas_coefficients (each (Nz, 1, 1)), as two associative scans (one pass each)."""
+    shape = r.shape
+    _, y = associative_scan(_linrec, (a.expand(shape), b * r), dim=1, combine_mode=mode)
+    _, x = associative_scan(_linrec, (c.expand(shape), y), dim=1, reverse=True, combine_mode=mode)
+    return x
+
+
 def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
     """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
@@ -336,10 +359,14 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
     ro = (0.0, 0.0, 0.0) if first else (ruo, rvo, rwo)
     us, vs, ws = predictor(u, v, w, p, ru, rv, rw, *ro, du, dv, dw, c, f1, f2, f12, half)
     us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)    # for U_b, float64 accumulation
-    if cn is not None:
-        Cu, Cw, gw = cn
+    if cn is not None and cn[0] == "band":
+        _, Cu, Cw, gw = cn
         us, vs = apply_band(Cu, us), apply_band(Cu, vs)
         ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
+    elif cn is not None:                                 # ("scan", u coefficients, w coefficients, g_w, mode)
+        _, su, sw, gw, mode = cn
+        us, vs = tri_scan(us, *su, mode=mode), tri_scan(vs, *su, mode=mode)
+        ws = tri_scan(ws, *sw, mode=mode) + gw * ww.unsqueeze(1)
     return us, vs, ws, ru, rv, rw, us_sum
 
 
@@ -574,7 +601,11 @@ class Channel:
                 wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=self.device),
                 gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), cn=None)
             if self.cn_band is not None:
-                s["cn"] = (t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
+                s["cn"] = ("band", t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
+            elif self.cn_mode == "scan":
+                smode = "pointwise" if self.use_compile and on_cuda else "generic"
+                co = lambda T: tuple(col(x) for x in thomas_coefficients(T))
+                s["cn"] = ("scan", co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw), s["gw"], smode)
             self.rk.append(s)
         shape = (batch, n, cfg.ny, cfg.nx)
         z = lambda: torch.zeros(shape, device=self.device, dtype=dtype)

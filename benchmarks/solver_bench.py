@@ -48,6 +48,7 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "compile+graph": (True, True, "eig", "auto"), "graph": (False, True, "eig", "auto"),
     "thomas": (True, True, "thomas", "auto"), "scan": (True, True, "scan", "auto"),
     "band": (True, True, "eig", "band"), "dense": (True, True, "eig", "dense"),
+    "cnscan": (True, True, "eig", "scan"), "allscan": (True, True, "scan", "scan"),
 }
 
 

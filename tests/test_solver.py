@@ -339,12 +339,14 @@ def test_cli_resume_equals_uninterrupted(tmp_path):
     assert np.array_equal(pa["uu"], pb["uu"]) and np.array_equal(pa["U"], pb["U"])
 
 
+@pytest.mark.parametrize("mode", ["band", "scan"])
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 2e-6)])
-def test_banded_crank_nicolson_equals_dense(dtype, tol):
-    """The GPU path's truncated-band CN inverse is the dense inverse to round-off."""
+def test_banded_and_scan_crank_nicolson_equal_dense(mode, dtype, tol):
+    """The truncated-band CN inverse and the associative-scan Thomas solve are the dense
+    inverse to round-off."""
     cfg = small(nz=40, gr=1.8, dt=0.0085)
     out = []
-    for mode in ("band", "dense"):
+    for mode in (mode, "dense"):
         f = random_flow(S.Config(**{**cfg.__dict__, "cn_solve": mode}), batch=2, seed=8, dtype=dtype)
         f.set_wall_velocity(random_wall(cfg, batch=2))
         f.advance(10)
