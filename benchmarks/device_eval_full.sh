@@ -2,7 +2,8 @@
 # The full four-case evaluation at the paper's windows (settle 8 intervals, 100 t.u. noctrl and
 # opposition, 500 t.u. for the learnt cases) on the paper domain, timed (issue 6). Resumable:
 # a device command lasts at most 10 minutes, so each call runs until STOP seconds, checkpoints
-# (SIGTERM from timeout), and the next call continues with the same command. Without trained
+# (SIGTERM from timeout), and the next call continues with the same command (on the same warm
+# machine: the checkpoint is too large to carry back). Without trained
 # policies, random-init ones stand in (the cost does not depend on the weights).
 # Needs runs/fields/paper_field.h5 (e.g. solver.py --preset paper --init runs/fields/mfu_field.h5
 # --tile 4 4 --time 0.425 --out runs/paper_tile; carry runs/fields).
