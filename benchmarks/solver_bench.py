@@ -55,14 +55,20 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
 def run(preset, dtype, batch, variant, n=60):
     compile_, graph, poisson, cn = VARIANTS[variant]
     cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn)
+    gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()
     base = torch.cuda.memory_allocated()
+    base_reserved = torch.cuda.memory_reserved()
     flow = S.Channel(cfg, batch=batch, device="cuda", dtype=dtype)
     flow.init_laminar(noise=0.2, vortices=0.2)
     ms = time_steps(flow, n)
     peak = torch.cuda.max_memory_allocated() - base     # includes compile/warm-up transients
-    resident = torch.cuda.memory_allocated() - base     # steady state: fields + the graph's pool
+    # steady state of a long run: the fields plus the CUDA graph's private pool, which stays
+    # reserved (not "allocated") between replays; empty_cache drops the warm-up's cached blocks
+    torch.cuda.synchronize()
+    torch.cuda.empty_cache()
+    resident = torch.cuda.memory_reserved() - base_reserved
     npts = batch * cfg.nx * cfg.ny * cfg.nz
     ok = bool(flow.healthy.all()) and abs(float(flow.bulk_velocity().max()) - 1) < 1e-5
     div = float(flow.max_divergence().max())
