@@ -102,14 +102,17 @@ def test_poisson_second_order_and_methods_agree():
     assert abs(_poisson_error(16, "thomas") - e[1]) < 1e-10
 
 
-def test_poisson_methods_identical_on_random_rhs():
+@pytest.mark.parametrize("method", ["thomas", "scan"])
+def test_poisson_methods_identical_on_random_rhs(method):
+    """Thomas (loop over z) and Thomas as associative scans (the GPU variant; eager here)
+    equal the eigen-basis solve."""
     cfg = small(nx=8, ny=12, nz=10)
     g = S.Grid(cfg)
     f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64)
     f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 96)
     a = S.Poisson(g, "cpu", F64, "eig").solve(f)
-    b = S.Poisson(g, "cpu", F64, "thomas").solve(f)
-    assert torch.allclose(a, b, atol=1e-10)
+    b = S.Poisson(g, "cpu", F64, method).solve(f)
+    assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
 
 
 def test_divergence_free_after_every_substep_with_transpiration():
@@ -374,16 +377,6 @@ def test_reset_member_after_blowup_is_clean():
     ref.advance(3)
     assert torch.equal(f.u, ref.u) and torch.equal(f.p, ref.p)
 
-
-def test_poisson_scan_equals_eig():
-    """The associative-scan Thomas solve (the GPU variant; eager here) equals the eigen-basis one."""
-    cfg = small(nx=8, ny=12, nz=10)
-    g = S.Grid(cfg)
-    f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64)
-    f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 96)
-    a = S.Poisson(g, "cpu", F64, "eig").solve(f)
-    b = S.Poisson(g, "cpu", F64, "scan").solve(f)
-    assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
 
 
 def test_compiled_path_equals_eager():
