@@ -81,13 +81,27 @@ def run(preset, dtype, batch, variant, n=60):
                 ok=ok, max_div=div)
 
 
+def check():
+    """The fast path computes the same flow: compile + CUDA graph against eager, float64."""
+    ref = S.Channel(S.Config.preset("mfu", compile=False, cuda_graph=False), batch=2, device="cuda")
+    ref.init_laminar(noise=0.2, vortices=0.2)
+    fast = S.Channel(S.Config.preset("mfu"), batch=2, device="cuda")
+    fast.load_state(ref.state())
+    ref.advance(20)
+    fast.advance(20)
+    print(f"check: compile+graph vs eager after 20 steps (float64): max |du| = "
+          f"{float((ref.u - fast.u).abs().max()):.2e}, dpdx {float(ref.scalars()['dpdx'][0]):.8f} vs "
+          f"{float(fast.scalars()['dpdx'][0]):.8f}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="paper and mfu at B=1 only")
     ap.add_argument("--out", default=os.environ.get("OUT", "runs/bench"), help="folder for bench.json")
     ap.add_argument("--variants", default="eager,compile,compile+graph,thomas",
-                    help="comma-separated: eager, compile, compile+graph, graph, thomas")
+                    help="comma-separated: " + ", ".join(VARIANTS))
     ap.add_argument("--profile", action="store_true", help="only profile paper/float32/B=1 kernels")
+    ap.add_argument("--no-check", action="store_true", help="skip the compile+graph vs eager check")
     ap.add_argument("--plan", default="", help="explicit rows preset:dtype:batch:variant,... "
                     "(e.g. paper:float32:1:compile+graph); overrides --quick/--variants")
     a = ap.parse_args()
@@ -105,16 +119,8 @@ def main():
         return
     bw = copy_bandwidth()
     print(f"device {torch.cuda.get_device_name()}, torch {torch.__version__}, copy bandwidth {bw / 1e12:.2f} TB/s", flush=True)
-    # the fast path computes the same flow: compile + CUDA graph against eager, float64
-    ref = S.Channel(S.Config.preset("mfu", compile=False, cuda_graph=False), batch=2, device="cuda")
-    ref.init_laminar(noise=0.2, vortices=0.2)
-    fast = S.Channel(S.Config.preset("mfu"), batch=2, device="cuda")
-    fast.load_state(ref.state())
-    ref.advance(20); fast.advance(20)
-    print(f"check: compile+graph vs eager after 20 steps (float64): max |du| = "
-          f"{float((ref.u - fast.u).abs().max()):.2e}, dpdx {float(ref.scalars()['dpdx'][0]):.8f} vs "
-          f"{float(fast.scalars()['dpdx'][0]):.8f}", flush=True)
-    del ref, fast
+    if not a.no_check:
+        check()
     rows = []
     batches = {"paper": [1] if a.quick else [1, 8, 24], "mfu": [1] if a.quick else [1, 32, 128]}
     variants = a.variants.split(",")
