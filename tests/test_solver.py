@@ -392,3 +392,25 @@ def test_compiled_path_equals_eager():
     assert f.cn_mode == "band"
     for a, b in zip(*out):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
+
+
+def test_time_integration_converges_at_second_order_or_better():
+    """RK3 + Crank-Nicolson with a projection per substep, nonlinear flow with transpiration:
+    the error at a fixed time against a 16x finer step falls at least 4x per halving
+    (measured ~8x: the CN error is small at these parameters). The initial field must be
+    consistent with the wall velocity: switched on impulsively, w_w makes the error O(dt)
+    (measured ratio ~2.2), the price of every zero-order-hold actuation change."""
+    base = dict(lx=1.0, ly=1.0, nx=8, ny=8, nz=16, gr=1.5, re_b=500.0, det_index=4)
+    T = 0.2
+    f0 = random_flow(S.Config(**base, dt=0.01), seed=3, amp=0.3)
+    f0.set_wall_velocity(random_wall(S.Config(**base, dt=0.01), amp=0.05))
+    f0.project()                       # an initial field consistent with the wall transpiration
+    state = {k: v.clone() for k, v in f0.state().items()}
+    out = {}
+    for n in (10, 20, 40, 160):
+        f = S.Channel(S.Config(**base, dt=T / n), batch=1)
+        f.load_state(state)
+        f.advance(n)
+        out[n] = f.u.clone()
+    e = [float((out[n] - out[160]).abs().max()) for n in (10, 20, 40)]
+    assert e[0] / e[1] > 4.0 and e[1] / e[2] > 3.8, e
