@@ -12,11 +12,14 @@ export PYTHONUNBUFFERED=1
 R=$OUT/r; mkdir -p $R
 GM=${GRU_MARL:-policies/gru_marl_mfu.pt}; ES=${ES_POLICY:-policies/gru_marl_es_paper.pt}
 if [ ! -f "$GM" ] || [ ! -f "$ES" ]; then
-  python -c "import policy as P; P.save_policy('runs/random_policy.pt', P.PolicyNet(), {'note': 'random init, timing only'})"
+  # made once: a resumed evaluation refuses a policy file that changed
+  [ -f runs/random_policy.pt ] || python -c "import policy as P; P.save_policy('runs/random_policy.pt', P.PolicyNet(), {'note': 'random init, timing only'})"
   GM=runs/random_policy.pt; ES=runs/random_policy.pt
 fi
-if [ -f runs/eval_full/checkpoint.pt ]; then ARGS="--resume --out runs/eval_full"; else
-  ARGS="--domain paper --init runs/fields/paper_field.h5 --spinup 0 --gru-marl $GM --es $ES --out runs/eval_full"; fi
-timeout -s TERM ${STOP:-540} python evaluate.py $ARGS --checkpoint-every 50 --no-progress > $R/eval_full.log 2>&1
-echo "eval rc=$?"
-tail -5 $R/eval_full.log; cp runs/eval_full/summary.json runs/eval_full/tab_dr.md $R/ 2>/dev/null
+D=${RUN:-runs/eval_full}
+if [ -f $D/checkpoint.pt ]; then ARGS="--resume --out $D"; else
+  ARGS="--domain ${DOMAIN:-paper} --init ${INIT:-runs/fields/paper_field.h5} --spinup 0 --gru-marl $GM --es $ES --out $D ${EXTRA:-}"; fi
+T0=$(date +%s)
+timeout -s TERM ${STOP:-540} python evaluate.py $ARGS --checkpoint-every 50 --no-progress >> $R/eval_full.log 2>&1
+echo "eval rc=$? after $(( $(date +%s) - T0 )) s"
+tail -3 $R/eval_full.log; cp $D/summary.json $D/tab_dr.md $R/ 2>/dev/null
