@@ -534,6 +534,9 @@ class Poisson:
 # ----------------------------------------------------------------------------------
 # The channel: state, time stepping, flow-rate forcing, sensing, energy terms
 # ----------------------------------------------------------------------------------
+# inductor options for the solver's compiled passes (benchmarks/solver_bench.py tries some,
+# e.g. a larger max_fusion_size so the predictor becomes one kernel; empty = defaults)
+COMPILE_OPTIONS: dict = {}
 RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
 RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
 SCALARS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "cfl")
@@ -625,11 +628,9 @@ class Channel:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
             torch._dynamo.config.recompile_limit = max(64, torch._dynamo.config.recompile_limit)
-            self._pred = torch.compile(rk_predictor, dynamic=False)
-            self._div = torch.compile(divergence, dynamic=False)
-            self._corr = torch.compile(correct, dynamic=False)
-            self._speedf = torch.compile(max_speed, dynamic=False)
-            self._psum = torch.compile(plane_sums, dynamic=False)
+            comp = functools.partial(torch.compile, dynamic=False, options=dict(COMPILE_OPTIONS) or None)
+            self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
+            self._speedf, self._psum = comp(max_speed), comp(plane_sums)
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------

@@ -49,11 +49,17 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "thomas": (True, True, "thomas", "auto"), "scan": (True, True, "scan", "auto"),
     "band": (True, True, "eig", "band"), "dense": (True, True, "eig", "dense"),
     "cnscan": (True, True, "eig", "scan"), "allscan": (True, True, "scan", "scan"),
+    "bigfuse": (True, True, "eig", "auto"), "autotune": (True, True, "eig", "auto"),
 }
+# inductor options of the variants that differ only in how the passes are compiled
+OPTIONS = {"bigfuse": {"max_fusion_size": 512},
+           "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True}}
 
 
 def run(preset, dtype, batch, variant, n=60):
     compile_, graph, poisson, cn = VARIANTS[variant]
+    S.COMPILE_OPTIONS.clear()
+    S.COMPILE_OPTIONS.update(OPTIONS.get(variant, {}))
     cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn)
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()
