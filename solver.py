@@ -431,14 +431,18 @@ def _thomas_scan(fh, sa, sb, sc, wz, mode: str):
     return x - corr
 
 
-def zmatmul(M, a):
+def zmatmul(M, a, out=None):
     """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
-    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies)."""
+    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a buffer
+    (not a) to write into."""
     B, n = a.shape[0], a.shape[1]
     a2 = a.reshape(B, n, -1)
+    out = torch.empty_like(a) if out is None else out
     if B == 1:
-        return torch.mm(M, a2[0]).view_as(a)
-    return torch.bmm(M.expand(B, n, n), a2).view_as(a)
+        torch.mm(M, a2[0], out=out.view(B, n, -1)[0])
+    else:
+        torch.bmm(M.expand(B, n, n), a2, out=out.view(B, n, -1))
+    return out
 
 
 class Poisson:
@@ -507,13 +511,19 @@ class Poisson:
                 fn = functools.partial(_thomas_scan, mode="pointwise" if pointwise else "generic")
                 self._scan = torch.compile(fn, dynamic=False) if pointwise else fn
 
-    def solve(self, f):
+    def solve(self, f, overwrite: bool = False):
+        """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
+        the caller): every field-sized buffer saved is 4-8 bytes per grid point."""
         B, n = f.shape[0], self.nz
         if self.method == "eig":
             g = zmatmul(self.Vi, f)
-            gh = torch.fft.rfft2(g) * self.inv
-            g = torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward")   # unscaled: 1/N is in inv
-            return zmatmul(self.V, g)
+            gh = torch.fft.rfft2(g)
+            del g
+            gh.mul_(self.inv)
+            out = f if overwrite else torch.empty_like(f)
+            torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=out)   # unscaled: 1/N is in inv
+            del gh
+            return zmatmul(self.V, out)
         if self.method == "scan":
             fh = torch.view_as_real(torch.fft.rfft2(f))
             ph = self._scan(fh, self.sa, self.sb, self.sc, self.wz)
@@ -729,7 +739,7 @@ class Channel:
             gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
-        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw))
+        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw), overwrite=True)
         self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w,
                    cfg.implicit_z, gw, ww)
         del us, vs, ws, phi
