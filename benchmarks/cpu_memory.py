@@ -1,0 +1,30 @@
+"""Live memory of one solver step on the CPU (torch.profiler memory timeline), in fields
+(one field = Nx*Ny*Nz values) above what was allocated before the step. A proxy for where the
+GPU's peak sits: the CPU inductor backend fuses differently, so confirm on the device.
+
+    PYTHONPATH=. python benchmarks/cpu_memory.py [dense|band|scan]
+"""
+import json
+import os
+import sys
+import tempfile
+
+import numpy as np
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+import solver as S
+
+torch.set_num_threads(2)
+cfg = S.Config.preset("mfu", compile=True, cn_solve=sys.argv[1] if len(sys.argv) > 1 else "dense")
+f = S.Channel(cfg, batch=1, dtype=torch.float32)
+f.init_laminar(noise=0.2, vortices=0.2)
+f.advance(3)                                           # compile first
+with profile(activities=[ProfilerActivity.CPU], profile_memory=True, record_shapes=True, with_stack=True) as prof:
+    f.advance(1)
+path = os.path.join(tempfile.mkdtemp(), "mem.json")
+prof.export_memory_timeline(path, device="cpu")
+fields = np.array(json.load(open(path))[1]).sum(axis=1) / (cfg.nx * cfg.ny * cfg.nz * 4)
+print(f"cn_solve={cfg.cn_solve}: peak {fields.max():.1f} fields above the state (+4 for u, v, w, p), "
+      f"i.e. {4 * (fields.max() + 4):.0f} B/pt in float32")
+print("timeline (every 3rd event):", " ".join(f"{x:.1f}" for x in fields[::3]))
