@@ -1,5 +1,5 @@
 """Live memory of one solver step on the CPU (torch.profiler memory timeline), in fields
-(one field = Nx*Ny*Nz values) above what was allocated before the step. A proxy for where the
+(one field = Nx*Ny*Nz values), of the tensors the profiler tracks in that window. A proxy for where the
 GPU's peak sits: the CPU inductor backend fuses differently, so confirm on the device.
 
     PYTHONPATH=. python benchmarks/cpu_memory.py [dense|band|scan]
@@ -25,6 +25,7 @@ with profile(activities=[ProfilerActivity.CPU], profile_memory=True, record_shap
 path = os.path.join(tempfile.mkdtemp(), "mem.json")
 prof.export_memory_timeline(path, device="cpu")
 fields = np.array(json.load(open(path))[1]).sum(axis=1) / (cfg.nx * cfg.ny * cfg.nz * 4)
-print(f"cn_solve={cfg.cn_solve}: peak {fields.max():.1f} fields above the state (+4 for u, v, w, p), "
-      f"i.e. {4 * (fields.max() + 4):.0f} B/pt in float32")
+# the profiler tracks the tensors it sees allocated or used in the window (not the state)
+print(f"cn_solve={cfg.cn_solve}: peak of the tracked memory {fields.max():.1f} fields "
+      f"({4 * fields.max():.0f} B/pt in float32)")
 print("timeline (every 3rd event):", " ".join(f"{x:.1f}" for x in fields[::3]))
