@@ -306,15 +306,6 @@ def band_width(Ms, eps: float) -> int:
     return n - 1
 
 
-def _from_band(C: np.ndarray) -> np.ndarray:
-    b, n = (C.shape[0] - 1) // 2, C.shape[1]
-    M = np.zeros((n, n))
-    for j in range(2 * b + 1):
-        k = np.arange(max(0, b - j), min(n, n + b - j))
-        M[k, k + j - b] = C[j, k]
-    return M
-
-
 def apply_band(C, a):
     """sum_j C[j] * a[k + j - b] in z: a (2b+1)-point stencil, fused by the compiler into one
     memory-bound pass instead of a compute-bound dense (Nz x Nz) matmul."""
@@ -328,22 +319,29 @@ def apply_band(C, a):
     return out
 
 
+def thomas_sweeps(lo, di, up):
+    """LU of a tridiagonal system along axis 0 (lo[0] and up[-1] unused; trailing axes are
+    independent systems): returns (den, cp) of the Thomas sweeps
+    y_k = (r_k - lo_k y_k-1) / den_k,  x_k = y_k - cp_k x_k+1."""
+    den, cp = np.zeros_like(di), np.zeros_like(di)
+    for k in range(di.shape[0]):
+        den[k] = di[k] - (lo[k] * cp[k - 1] if k else 0.0)
+        cp[k] = up[k] / den[k] if k < di.shape[0] - 1 else 0.0
+    return den, cp
+
+
 def thomas_coefficients(T: np.ndarray):
     """The Thomas sweeps of a tridiagonal T as two linear recurrences: forward
     y_k = a_k y_k-1 + b_k r_k, backward x_k = c_k x_k+1 + y_k. Returns (a, b, c)."""
-    n = T.shape[0]
-    lo = np.r_[0.0, np.diag(T, -1)]
-    up = np.r_[np.diag(T, 1), 0.0]
-    den, cp = np.zeros(n), np.zeros(n)
-    for k in range(n):
-        den[k] = T[k, k] - (lo[k] * cp[k - 1] if k else 0.0)
-        cp[k] = up[k] / den[k]
+    lo, up = np.r_[0.0, np.diag(T, -1)], np.r_[np.diag(T, 1), 0.0]
+    den, cp = thomas_sweeps(lo, np.diag(T).copy(), up)
     return -lo / den, 1.0 / den, -cp
 
 
 def tri_scan(r, a, b, c, mode: str):
-    """Solve T x = r along z (dim 1) for a tridiagonal T constant in x, y, from its
-    thomas_coefficients (each (Nz, 1, 1)), as two associative scans (one pass each)."""
+    """Solve T x = r along z (dim 1) from T's thomas_coefficients (broadcastable against r:
+    (Nz, 1, 1) for the CN operators, per wavenumber for the Poisson), as two associative
+    scans (one pass each)."""
     shape = r.shape
     _, y = associative_scan(_linrec, (a.expand(shape), b * r), dim=1, combine_mode=mode)
     _, x = associative_scan(_linrec, (c.expand(shape), y), dim=1, reverse=True, combine_mode=mode)
@@ -421,9 +419,7 @@ def _linrec(x, y):
 def _thomas_scan(fh, sa, sb, sc, wz, mode: str):
     """Thomas for every wavenumber pair: forward y_k = sa_k y_k-1 + sb_k f_k, backward
     x_k = sc_k x_k+1 + y_k, both as associative scans over z (dim 1) of (B, Nz, Ny, Nx/2+1, 2)."""
-    shape = fh.shape
-    _, y = associative_scan(_linrec, (sa.expand(shape), sb * fh), dim=1, combine_mode=mode)
-    _, x = associative_scan(_linrec, (sc.expand(shape), y), dim=1, reverse=True, combine_mode=mode)
+    x = tri_scan(fh, sa, sb, sc, mode)
     # the (0, 0) mode was pinned at phi[0] = 0: move it to zero volume mean
     m = (x[:, :, 0, 0, :] * wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
     corr = torch.zeros_like(x[:, :1])
@@ -492,13 +488,7 @@ class Poisson:
             up3 = np.broadcast_to(up[:, None, None], di.shape).copy()
             # the singular (0,0) mode: pin phi[0] = 0, the mean is removed afterwards
             di[0, 0, 0], up3[0, 0, 0] = 1.0, 0.0
-            cp = np.zeros_like(di)
-            den = np.zeros_like(di)
-            den[0] = di[0]
-            cp[0] = up3[0] / den[0]
-            for k in range(1, n):
-                den[k] = di[k] - lo3[k] * cp[k - 1]
-                cp[k] = up3[k] / den[k]
+            den, cp = thomas_sweeps(lo3, di, up3)
             t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
             self.lo, self.cp, self.deni = t(lo3), t(cp), t(1.0 / den)
             self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
@@ -602,8 +592,9 @@ class Channel:
             f12 = (gam + rho) * cfg.dt
             if self.cn_band is not None:
                 # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
+                keep = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= self.cn_band
+                Mu, Mw = np.where(keep, Mu, 0.0), np.where(keep, Mw, 0.0)
                 Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
-                Mu, Mw = _from_band(Cu), _from_band(Cw)
             gu = Mu.sum(axis=1)
             # the coefficients are 0-d tensors, not Python floats, so one compiled graph
             # serves all three substeps instead of one specialisation each
@@ -744,7 +735,7 @@ class Channel:
                    cfg.implicit_z, gw, ww)
         del us, vs, ws, phi
         # U_b of the new state (in place: graph-safe)
-        self._ub.copy_((self._psum(u) * self.dzf64).sum(-1) / (cfg.nx * cfg.ny * cfg.lz))
+        self._ub.copy_(self.bulk_velocity())
         return inc + defect
 
     def _step_impl(self):
@@ -804,8 +795,8 @@ class Channel:
     # ---- diagnostics --------------------------------------------------------------
     def bulk_velocity(self) -> torch.Tensor:
         """U_b per flow (B,), accumulated in float64."""
-        m = self.u.mean(dim=(-2, -1), dtype=torch.float64)
-        return (m * self.dzf64).sum(-1) / self.cfg.lz
+        cfg = self.cfg
+        return (self._psum(self.u) * self.dzf64).sum(-1) / (cfg.nx * cfg.ny * cfg.lz)
 
     def max_divergence(self) -> torch.Tensor:
         d = divergence(self.u, self.v, self.w, self.ww, self.c)
