@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# One device call of GPU measurements, every stage time-boxed and switchable (1 = run):
+#   BENCH   solver rows of benchmarks/solver_bench.py --plan "$PLAN" (CHECK=0 skips its eager check)
+#   PROFILE kernel profile of the paper grid, fp32, B=1
+#   ES      a paper field tiled from the mfu field, then one short ES generation (time per actuation)
+#   EVAL    the four-case evaluation on the paper domain over short windows (timing)
+#   OPP     opposition held (every 0) vs continuous (every 1) on the mfu, window WOPP t.u.
+#   MARL    a one-episode pretraining chunk on the mfu (throughput)
+# Small results are packed into $OUT/results.tgz (the device returns at most 8 files). Needs
+# runs/fields/mfu_field.h5 (carry runs/fields). Examples:
+#   bash benchmarks/device_measure.sh                                  # bench + profile + ES
+#   PLAN=paper:float32:1:compile+graph,paper:float32:1:cnscan,paper:float32:1:bigfuse ES=0 CHECK=0 \
+#     bash benchmarks/device_measure.sh                                # the next solver variants
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+R=$OUT/r; mkdir -p $R runs/fields
+T0=$(date +%s); el() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
+PLAN=${PLAN:-paper:float32:1:compile+graph,paper:float64:1:compile+graph,paper:float32:24:compile+graph}
+NOCHECK=$([ "${CHECK:-1}" = 1 ] || echo --no-check)
+if [ "${BENCH:-1}" = 1 ]; then
+  timeout ${BENCH_S:-150} python benchmarks/solver_bench.py $NOCHECK --plan "$PLAN" --out $R > $R/bench.log 2>&1; el "bench rc=$?"
+fi
+if [ "${PROFILE:-1}" = 1 ]; then
+  timeout 40 python benchmarks/solver_bench.py --profile > $R/profile.txt 2>&1; el "profile rc=$?"
+fi
+[ -f runs/random_policy.pt ] || python -c "import policy as P; P.save_policy('runs/random_policy.pt', P.PolicyNet(), {'note': 'random init, timing only'})"
+if [ "${ES:-1}" = 1 ] || [ "${EVAL:-0}" = 1 ]; then
+  timeout 60 python solver.py --preset paper --init runs/fields/mfu_field.h5 --tile 4 4 --time ${TILE_T:-0.085} \
+    --out runs/paper_tile > $R/tile.log 2>&1; el "tile rc=$?"
+  cp runs/paper_tile/field.h5 runs/fields/paper_field.h5
+fi
+if [ "${ES:-1}" = 1 ]; then
+  timeout 110 python refine_es.py --preset paper --generations 1 --settle 1 --score 4 --name es_timing \
+    --warm_start runs/random_policy.pt --init runs/fields/paper_field.h5 > $R/es_timing.log 2>&1; el "es rc=$?"
+  cp runs/es_timing/es_summary.json $R/ 2>/dev/null
+fi
+if [ "${EVAL:-0}" = 1 ]; then
+  timeout 80 python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 --settle 0.425 \
+    --window-learnt 8.5 --window-baseline 4.25 --block-min 1 --no-progress \
+    --gru-marl runs/random_policy.pt --es runs/random_policy.pt --out runs/eval_timing > $R/eval_timing.log 2>&1; el "eval rc=$?"
+fi
+if [ "${OPP:-0}" = 1 ]; then
+  for E in 0 1; do
+    timeout 55 python evaluate.py --domain mfu --init runs/fields/mfu_field.h5 --init-member 1 --spinup 0 \
+      --cases noctrl,opposition --opposition-every $E --window-baseline ${WOPP:-40} --block-min 5 --no-progress \
+      --out runs/opp_every$E > $R/opp_every$E.log 2>&1; el "opposition every=$E rc=$?"
+    cp runs/opp_every$E/summary.json $R/opp_every${E}_summary.json 2>/dev/null
+  done
+fi
+if [ "${MARL:-0}" = 1 ]; then
+  timeout 70 python pretrain_marl.py --preset mfu --bank runs/fields/mfu_field.h5 --run-name marl_tp \
+    --episodes 1 --episode-actuations 30 --baseline-actuations 4 --learning-starts 8 --save-every 1 --eval-every 0 \
+    > $R/marl.log 2>&1; el "marl rc=$?"
+  cp runs/marl_tp/summary.json $R/marl_summary.json 2>/dev/null
+fi
+tar czf $OUT/results.tgz -C $R .
+for f in bench.log es_timing.log eval_timing.log marl.log; do [ -f $R/$f ] && { echo "== $f"; grep -v "^[{|]" $R/$f | tail -4; }; done
+[ -f $R/bench.log ] && grep "^|" $R/bench.log
+[ -f $R/profile.txt ] && grep -A16 "Name" $R/profile.txt | cut -c1-75,150-230
+true
