@@ -111,10 +111,11 @@ class Config:
         help="comma-separated cases to run, noctrl required (default: noctrl,opposition,gru_marl,es and every "
              "--policy; a named case whose checkpoint is missing is an error)"))
     opposition_alpha: float = field(default=1.0, metadata=dict(help="opposition gain: w_w = -alpha w'(z_d)"))
-    opposition_every: int = field(default=0, metadata=dict(
+    opposition_every: int = field(default=1, metadata=dict(
         help="re-sense and re-set the opposition wall field every N solver steps inside each actuation "
-             "interval (1 = continuous, as in Choi et al. 1994; 0 = once per interval, like the learnt "
-             "controllers). It must divide --steps-per-action. The hold matters: see VALIDATION.md"))
+             "interval (1 = continuous, as in Choi et al. 1994; 0 = once per interval, held like the "
+             "learnt controllers: on the paper's gr = 1.8 grid the held law grows without bound and "
+             "diverges, see VALIDATION.md). It must divide --steps-per-action"))
     reset_every: int = field(default=16, metadata=dict(
         help="zero the GRU hidden state every K actuations, as in training (0 = never)"))
     steps_per_action: int = field(default=50, metadata=dict(
@@ -926,16 +927,17 @@ def run(cfg: Config) -> int:
             ww, a = mixed.act(u_d, w_d)
             ww = torch.where(alive[:, None, None], ww, 0.0)  # a diverged member gets no actuation
             flow.set_wall_velocity(ww, check=False)  # every controller is mean-free by construction
+            ww0 = flow.ww.clone()  # the answer to the plane just sensed (opposition may re-set it below)
             if opp_rows(rows) and 0 < cfg.opposition_every < cfg.steps_per_action:
                 # opposition re-senses inside the interval; the other members hold their field
                 opp = torch.tensor(opp_rows(rows), device=device)
                 for sub in range(cfg.steps_per_action // cfg.opposition_every):
                     if sub:
+                        # only the opposition rows are re-set (mean-free by construction): passing
+                        # the held rows through set_wall_velocity again would perturb them by round-off
                         w2 = flow.detection_plane()[1][opp]
-                        ww2 = flow.ww.clone()
-                        ww2[opp] = -cfg.opposition_alpha * (w2 - w2.mean((-2, -1), keepdim=True))
-                        ww2[opp] = torch.where(alive[opp, None, None], ww2[opp], 0.0)
-                        flow.set_wall_velocity(ww2, check=False)
+                        w2 = -cfg.opposition_alpha * (w2 - w2.mean((-2, -1), keepdim=True))
+                        flow.ww[opp] = torch.where(alive[opp, None, None], w2, 0.0)
                     flow.advance(cfg.opposition_every)
             else:
                 flow.advance(cfg.steps_per_action)
@@ -944,11 +946,11 @@ def run(cfg: Config) -> int:
             alive &= flow.healthy
             mask = win[it, rows_t] & alive
             acc.add_interval(it, rows_t, mask, log, flow.stats)
-            acc.add_plane(rows_t, mask, u_d, w_d, flow.ww, a)
+            acc.add_plane(rows_t, mask, u_d, w_d, ww0, a)
             for j, k in snap_at.get(it, []):
                 if j in rows:
                     b = rows.index(j)
-                    for i, f in enumerate((flow.ww[b], u_d[b], w_d[b])):
+                    for i, f in enumerate((ww0[b], u_d[b], w_d[b])):
                         acc.t["snaps"][j, k, i].copy_(f)
             # the one host synchronisation of the interval: health and the running DR
             dp = acc.t["dp"]

@@ -78,9 +78,11 @@ class Config:
     det_index: int = 20         # detection plane, CaNS 1-based index k: u at zc[k-1], w at zf[k]
     implicit_z: bool = True     # Crank-Nicolson wall-normal diffusion (paper's build); False = explicit
     poisson: str = "eig"        # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
-                                # (loop over z) or 'scan' (Thomas as associative scans; compiled on CUDA)
+                                # (loop over z), 'sweep' (that loop unrolled, fused by the compiler)
+                                # or 'scan' (Thomas as associative scans; compiled on CUDA)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
-                                # (matmul), 'scan' (Thomas as associative scans); 'auto' = band for
+                                # (matmul), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
+                                # loop unrolled, fused by the compiler); 'auto' = band for
                                 # compiled CPU runs, dense on CUDA and eager
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
@@ -105,12 +107,12 @@ class Config:
             raise SolverError("lengths, re_b and dt must be positive")
         if not 1 <= self.det_index <= self.nz - 1:
             raise SolverError(f"det_index={self.det_index} outside 1..{self.nz - 1}")
-        if self.poisson not in ("eig", "thomas", "scan"):
-            raise SolverError(f"poisson='{self.poisson}': choose 'eig', 'thomas' or 'scan'")
+        if self.poisson not in ("eig", "thomas", "scan", "sweep"):
+            raise SolverError(f"poisson='{self.poisson}': choose 'eig', 'thomas', 'scan' or 'sweep'")
         if self.gr < 0:
             raise SolverError("gr must be >= 0")
-        if self.cn_solve not in ("auto", "band", "dense", "scan"):
-            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'dense' or 'scan'")
+        if self.cn_solve not in ("auto", "band", "dense", "scan", "sweep"):
+            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'dense', 'scan' or 'sweep'")
 
 
 # ----------------------------------------------------------------------------------
@@ -348,6 +350,23 @@ def tri_scan(r, a, b, c, mode: str):
     return x
 
 
+def tri_sweep(r, m, b, c):
+    """The Thomas solve along z (dim 1) written out plane by plane, y_k = b_k (r_k + m_k y_k-1),
+    x_k = c_k x_k+1 + y_k (m = -lower diagonal, b = 1/pivot, c = -cp): every statement is
+    pointwise over the wall-parallel points, so the compiler can fuse the unrolled loop into
+    one kernel that reads r once and writes x once, a thread per column, where a dense
+    (Nz x Nz) GEMM is compute-bound. m, b, c: (Nz, ...) broadcastable against a plane r[:, k]."""
+    n = r.shape[1]
+    y = [b[0] * r[:, 0]]
+    for k in range(1, n):
+        y.append(b[k] * (r[:, k] + m[k] * y[k - 1]))
+    x = [None] * n
+    x[n - 1] = y[n - 1]
+    for k in range(n - 2, -1, -1):
+        x[k] = c[k] * x[k + 1] + y[k]
+    return torch.stack(x, dim=1)
+
+
 def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
     """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
@@ -361,6 +380,10 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
         _, Cu, Cw, gw = cn
         us, vs = apply_band(Cu, us), apply_band(Cu, vs)
         ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
+    elif cn is not None and cn[0] == "sweep":            # ("sweep", u coefficients, w coefficients, g_w)
+        _, su, sw, gw = cn
+        us, vs = tri_sweep(us, *su), tri_sweep(vs, *su)
+        ws = tri_sweep(ws, *sw) + gw * ww.unsqueeze(1)
     elif cn is not None:                                 # ("scan", u coefficients, w coefficients, g_w, mode)
         _, su, sw, gw, mode = cn
         us, vs = tri_scan(us, *su, mode=mode), tri_scan(vs, *su, mode=mode)
@@ -450,9 +473,11 @@ class Poisson:
     'thomas': tridiagonal solve per wavenumber pair, a loop over z (reference path).
     'scan': the same Thomas sweeps written as two linear recurrences (y_k = a_k y_k-1 + b_k)
     and evaluated by a parallel associative scan, which torch.compile turns into one
-    memory-bound kernel per sweep on the GPU (eager elsewhere)."""
+    memory-bound kernel per sweep on the GPU (eager elsewhere).
+    'sweep': the Thomas loop unrolled over z (tri_sweep), compiled when the solver is, so
+    the whole z-solve of the spectrum can become one kernel over the wavenumber pairs."""
 
-    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False):
+    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False, options=None):
         cfg = grid.cfg
         self.method, self.nx, self.ny, self.nz = method, cfg.nx, cfg.ny, cfg.nz
         kx = np.arange(cfg.nx // 2 + 1)
@@ -492,6 +517,12 @@ class Poisson:
             t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
             self.lo, self.cp, self.deni = t(lo3), t(cp), t(1.0 / den)
             self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
+            if method == "sweep":
+                deni = 1.0 / den
+                deni[0, 0, 0] = 0.0                     # the pinned row: phi[0] of the (0,0) mode = 0
+                self.sm = t(-lo)[:, None, None, None]
+                self.sb, self.sc = t(deni)[..., None], t(-cp)[..., None]
+                self._sweep = torch.compile(tri_sweep, dynamic=False, options=options or None) if compiled else tri_sweep
             if method == "scan":
                 deni = 1.0 / den
                 deni[0, 0, 0] = 0.0                     # the pinned row: phi[0] of the (0,0) mode = 0
@@ -514,6 +545,16 @@ class Poisson:
             torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=out)   # unscaled: 1/N is in inv
             del gh
             return zmatmul(self.V, out)
+        if self.method == "sweep":
+            fh = torch.view_as_real(torch.fft.rfft2(f))
+            ph = self._sweep(fh, self.sm, self.sb, self.sc)
+            del fh
+            # the (0, 0) mode was pinned at phi[0] = 0: move it to zero volume mean (in place, in
+            # eager code: inside the compiled pass it would cost a copy of the whole spectrum)
+            p00 = ph[:, :, 0, 0, :]
+            p00 -= (p00 * self.wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
+            out = f if overwrite else torch.empty_like(f)
+            return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx), out=out)
         if self.method == "scan":
             fh = torch.view_as_real(torch.fft.rfft2(f))
             ph = self._scan(fh, self.sa, self.sb, self.sc, self.wz)
@@ -537,6 +578,14 @@ class Poisson:
 # inductor options for the solver's compiled passes (benchmarks/solver_bench.py tries some,
 # e.g. a larger max_fusion_size so the predictor becomes one kernel; empty = defaults)
 COMPILE_OPTIONS: dict = {}
+
+
+def compile_options(cfg) -> dict:
+    """inductor options of the compiled passes: an unrolled Thomas sweep is ~2 Nz nodes, which
+    inductor's default max_fusion_size (64) would cut into ~Nz/5 kernels, each boundary a
+    round trip of the sweep's intermediate planes through memory; COMPILE_OPTIONS override."""
+    opts = {"max_fusion_size": 4 * cfg.nz + 64} if "sweep" in (cfg.cn_solve, cfg.poisson) else {}
+    return {**opts, **COMPILE_OPTIONS}
 RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
 RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
 SCALARS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "cfl")
@@ -575,7 +624,8 @@ class Channel:
             wmask=col(np.r_[np.ones(n - 1), 0.0]),
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        self.poisson = Poisson(g, self.device, dtype, cfg.poisson, compiled=self.use_compile)
+        self.poisson = Poisson(g, self.device, dtype, cfg.poisson, compiled=self.use_compile,
+                               options=compile_options(cfg))
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
         # and the wall-velocity profile g_w = c M b for w
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
@@ -606,6 +656,11 @@ class Channel:
                 gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), cn=None)
             if self.cn_band is not None:
                 s["cn"] = ("band", t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
+            elif self.cn_mode == "sweep":
+                def co(T):
+                    a, b, c = thomas_coefficients(T)
+                    return col(a / b), col(b), col(c)
+                s["cn"] = ("sweep", co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw), s["gw"])
             elif self.cn_mode == "scan":
                 smode = "pointwise" if self.use_compile and on_cuda else "generic"
                 co = lambda T: tuple(col(x) for x in thomas_coefficients(T))
@@ -629,7 +684,7 @@ class Channel:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
             torch._dynamo.config.recompile_limit = max(64, torch._dynamo.config.recompile_limit)
-            comp = functools.partial(torch.compile, dynamic=False, options=dict(COMPILE_OPTIONS) or None)
+            comp = functools.partial(torch.compile, dynamic=False, options=compile_options(cfg) or None)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
         self.stats = Statistics(self)

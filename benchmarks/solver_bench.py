@@ -50,10 +50,13 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "band": (True, True, "eig", "band"), "dense": (True, True, "eig", "dense"),
     "cnscan": (True, True, "eig", "scan"), "allscan": (True, True, "scan", "scan"),
     "bigfuse": (True, True, "eig", "auto"), "autotune": (True, True, "eig", "auto"),
+    "sweep": (True, True, "eig", "sweep"), "psweep": (True, True, "sweep", "auto"),
+    "allsweep": (True, True, "sweep", "sweep"), "allsweep+cd": (True, True, "sweep", "sweep"),
 }
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512},
-           "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True}}
+           "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
+           "allsweep+cd": {"coordinate_descent_tuning": True}}
 
 
 def run(preset, dtype, batch, variant, n=60):

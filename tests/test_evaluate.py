@@ -212,7 +212,8 @@ def replay(inputs, ctrl, n_act, n_settle):
 
 def test_energy_terms_match_direct_computation(inputs, tmp_path):
     out = tmp_path / "budget"
-    assert E.main(argv(inputs, out, "--cases", "noctrl,opposition")) == 0
+    # held opposition (--opposition-every 0), the cadence replay() redoes by hand
+    assert E.main(argv(inputs, out, "--cases", "noctrl,opposition", "--opposition-every", "0")) == 0
     ref = replay(inputs, P.ZeroController(), 3, 1)
     d = replay(inputs, P.Opposition(1.0), 3, 1)
     with h5py.File(out / "stats_opposition.h5") as f:
@@ -372,10 +373,11 @@ def test_help_documents_every_flag():
 
 
 def test_opposition_every_step_resenses_inside_the_interval(inputs, run_dir, tmp_path):
-    """--opposition-every 1 re-senses w' each step: the opposition case changes, the
-    non-actuated reference does not, and a cadence that does not divide the interval is refused."""
-    out = tmp_path / "opp1"
-    assert E.main(argv(inputs, out, "--opposition-every", "1", "--cases", "noctrl,opposition")) == 0
+    """The default (--opposition-every 1) re-senses w' each step: against the held law
+    (--opposition-every 0) the opposition case changes, the non-actuated reference does not,
+    and a cadence that does not divide the interval is refused."""
+    out = tmp_path / "opp0"
+    assert E.main(argv(inputs, out, "--opposition-every", "0", "--cases", "noctrl,opposition")) == 0
     a, b = summary(run_dir)["cases"], summary(out)["cases"]
     # the same per-step values; only the batch-shaped time means may round differently (1 ulp)
     assert a["noctrl"]["dpdx_mean"] == pytest.approx(b["noctrl"]["dpdx_mean"], rel=1e-13, abs=0)

@@ -102,7 +102,7 @@ def test_poisson_second_order_and_methods_agree():
     assert abs(_poisson_error(16, "thomas") - e[1]) < 1e-10
 
 
-@pytest.mark.parametrize("method", ["thomas", "scan"])
+@pytest.mark.parametrize("method", ["thomas", "scan", "sweep"])
 def test_poisson_methods_identical_on_random_rhs(method):
     """Thomas (loop over z) and Thomas as associative scans (the GPU variant; eager here)
     equal the eigen-basis solve."""
@@ -342,7 +342,7 @@ def test_cli_resume_equals_uninterrupted(tmp_path):
     assert np.array_equal(pa["uu"], pb["uu"]) and np.array_equal(pa["U"], pb["U"])
 
 
-@pytest.mark.parametrize("mode", ["band", "scan"])
+@pytest.mark.parametrize("mode", ["band", "scan", "sweep"])
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 2e-6)])
 def test_banded_and_scan_crank_nicolson_equal_dense(mode, dtype, tol):
     """The truncated-band CN inverse and the associative-scan Thomas solve are the dense
