@@ -15,6 +15,6 @@ if [ "${CASES:-opp}" = all ]; then STOP=${STOP:-450} bash benchmarks/device_eval
   echo "eval rc=$? $(( $(date +%s) - T )) s"; tail -4 $OUT/r/eval_opp.log; cp runs/eval_opp/summary.json $OUT/r/opp_summary.json
 fi
 L=$(( ${TOTAL:-570} - ($(date +%s) - T) )); echo "bench gets $L s"
-[ $L -gt 30 ] && PLAN=${PLAN:-paper:float32:1:compile+graph,paper:float32:1:allsweep,paper:float32:1:sweep,paper:float32:1:psweep,paper:float64:1:allsweep} \
+[ $L -gt 30 ] && PLAN=${PLAN:-paper:float32:1:compile+graph,paper:float32:1:allsweep,paper:float32:1:allsweep+cd,paper:float64:1:allsweep,paper:float32:1:sweep} \
   BENCH_S=$L PROFILE=0 ES=0 CHECK=0 bash benchmarks/device_measure.sh
 echo "total $(( $(date +%s) - T )) s"
