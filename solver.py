@@ -584,7 +584,10 @@ def compile_options(cfg) -> dict:
     """inductor options of the compiled passes: an unrolled Thomas sweep is ~2 Nz nodes, which
     inductor's default max_fusion_size (64) would cut into ~Nz/5 kernels, each boundary a
     round trip of the sweep's intermediate planes through memory; COMPILE_OPTIONS override."""
-    opts = {"max_fusion_size": 4 * cfg.nz + 64} if "sweep" in (cfg.cn_solve, cfg.poisson) else {}
+    # (and one launch configuration: autotuning several, each a long compile of the ~200-statement
+    # kernel, is the suspected reason the first GPU try did not finish compiling in 205 s)
+    opts = ({"max_fusion_size": 4 * cfg.nz + 64, "triton.autotune_pointwise": False}
+            if "sweep" in (cfg.cn_solve, cfg.poisson) else {})
     return {**opts, **COMPILE_OPTIONS}
 RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
 RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
