@@ -114,8 +114,8 @@ class Config:
     opposition_every: int = field(default=1, metadata=dict(
         help="re-sense and re-set the opposition wall field every N solver steps inside each actuation "
              "interval (1 = continuous, as in Choi et al. 1994; 0 = once per interval, held like the "
-             "learnt controllers: on the paper's gr = 1.8 grid the held law grows without bound and "
-             "diverges, see VALIDATION.md). It must divide --steps-per-action"))
+             "learnt controllers: held, the law bursts after ~45 t.u. on both the mfu and the paper "
+             "z-grid and diverged on the paper domain, see VALIDATION.md). It must divide --steps-per-action"))
     reset_every: int = field(default=16, metadata=dict(
         help="zero the GRU hidden state every K actuations, as in training (0 = never)"))
     steps_per_action: int = field(default=50, metadata=dict(
