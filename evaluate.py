@@ -3,9 +3,9 @@
 It also gathers the statistics behind every figure of the Results section, for analyze.py.
 
 All controllers start from one turbulent field and run side by side in the solver's batch
-dimension: noctrl (w_w = 0), opposition (w_w = -w'(z_d), Choi et al. 1994), gru_marl (the policy
-trained on the minimal flow unit, applied unchanged) and es (the same policy after refinement),
-plus any --policy NAME=PATH. Each case is averaged over its own window after a common settling
+dimension: noctrl (w_w = 0), opposition (w_w = -w'(z_d), Choi et al. 1994, re-sensed every solver
+step), gru_marl (the policy trained on the minimal flow unit, applied unchanged, acting once per
+50-step interval) and es (the same policy after refinement), plus any --policy NAME=PATH. Each case is averaged over its own window after a common settling
 period: 500 t.u. for the learnt controllers, 100 t.u. for the baselines, as in the paper.
 
 Launch:
