@@ -515,18 +515,17 @@ class Poisson:
             di[0, 0, 0], up3[0, 0, 0] = 1.0, 0.0
             den, cp = thomas_sweeps(lo3, di, up3)
             t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
-            self.lo, self.cp, self.deni = t(lo3), t(cp), t(1.0 / den)
+            if method == "thomas":                      # (the other methods keep only what they use)
+                self.lo, self.cp, self.deni = t(lo3), t(cp), t(1.0 / den)
             self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
+            deni = 1.0 / den
+            deni[0, 0, 0] = 0.0                         # the pinned row: phi[0] of the (0,0) mode = 0
             if method == "sweep":
-                deni = 1.0 / den
-                deni[0, 0, 0] = 0.0                     # the pinned row: phi[0] of the (0,0) mode = 0
+                # (..., 1) so they broadcast over the real/imaginary pair
                 self.sm = t(-lo)[:, None, None, None]
                 self.sb, self.sc = t(deni)[..., None], t(-cp)[..., None]
                 self._sweep = torch.compile(tri_sweep, dynamic=False, options=options or None) if compiled else tri_sweep
             if method == "scan":
-                deni = 1.0 / den
-                deni[0, 0, 0] = 0.0                     # the pinned row: phi[0] of the (0,0) mode = 0
-                # (..., 1) so they broadcast over the real/imaginary pair
                 self.sa, self.sb, self.sc = t(-deni * lo3)[..., None], t(deni)[..., None], t(-cp)[..., None]
                 pointwise = compiled and torch.device(device).type == "cuda"
                 fn = functools.partial(_thomas_scan, mode="pointwise" if pointwise else "generic")
@@ -589,6 +588,8 @@ def compile_options(cfg) -> dict:
     opts = ({"max_fusion_size": 4 * cfg.nz + 64, "triton.autotune_pointwise": False}
             if "sweep" in (cfg.cn_solve, cfg.poisson) else {})
     return {**opts, **COMPILE_OPTIONS}
+
+
 RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
 RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
 SCALARS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "cfl")
