@@ -439,17 +439,6 @@ def _linrec(x, y):
     return x[0] * y[0], x[1] * y[0] + y[1]
 
 
-def _thomas_scan(fh, sa, sb, sc, wz, mode: str):
-    """Thomas for every wavenumber pair: forward y_k = sa_k y_k-1 + sb_k f_k, backward
-    x_k = sc_k x_k+1 + y_k, both as associative scans over z (dim 1) of (B, Nz, Ny, Nx/2+1, 2)."""
-    x = tri_scan(fh, sa, sb, sc, mode)
-    # the (0, 0) mode was pinned at phi[0] = 0: move it to zero volume mean
-    m = (x[:, :, 0, 0, :] * wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
-    corr = torch.zeros_like(x[:, :1])
-    corr[:, :, 0, 0, :] = m
-    return x - corr
-
-
 def zmatmul(M, a, out=None):
     """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
     (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a buffer
@@ -470,12 +459,13 @@ class Poisson:
 
     'eig': D_zz = V diag(lam) V^-1 (from the symmetric form D^1/2 L D^-1/2), applied as
     two dense (Nz x Nz) matmuls in physical space around an FFT + pointwise division.
-    'thomas': tridiagonal solve per wavenumber pair, a loop over z (reference path).
+    'thomas': tridiagonal solve per wavenumber pair, a loop over z (tri_sweep, eager: the
+    reference path).
     'scan': the same Thomas sweeps written as two linear recurrences (y_k = a_k y_k-1 + b_k)
     and evaluated by a parallel associative scan, which torch.compile turns into one
     memory-bound kernel per sweep on the GPU (eager elsewhere).
-    'sweep': the Thomas loop unrolled over z (tri_sweep), compiled when the solver is, so
-    the whole z-solve of the spectrum can become one kernel over the wavenumber pairs."""
+    'sweep': the same loop compiled when the solver is, so the unrolled z-solve of the
+    spectrum can become one kernel over the wavenumber pairs."""
 
     def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False, options=None):
         cfg = grid.cfg
@@ -515,26 +505,25 @@ class Poisson:
             di[0, 0, 0], up3[0, 0, 0] = 1.0, 0.0
             den, cp = thomas_sweeps(lo3, di, up3)
             t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
-            if method == "thomas":                      # (the other methods keep only what they use)
-                self.lo, self.cp, self.deni = t(lo3), t(cp), t(1.0 / den)
             self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
             deni = 1.0 / den
             deni[0, 0, 0] = 0.0                         # the pinned row: phi[0] of the (0,0) mode = 0
-            if method == "sweep":
-                # (..., 1) so they broadcast over the real/imaginary pair
-                self.sm = t(-lo)[:, None, None, None]
-                self.sb, self.sc = t(deni)[..., None], t(-cp)[..., None]
-                self._sweep = torch.compile(tri_sweep, dynamic=False, options=options or None) if compiled else tri_sweep
+            # coefficients per wavenumber pair, (..., 1) so they broadcast over the real/imaginary
+            # pair of the spectrum's real view; one z-solve function for the three methods
+            sb, sc = t(deni)[..., None], t(-cp)[..., None]
             if method == "scan":
-                self.sa, self.sb, self.sc = t(-deni * lo3)[..., None], t(deni)[..., None], t(-cp)[..., None]
                 pointwise = compiled and torch.device(device).type == "cuda"
-                fn = functools.partial(_thomas_scan, mode="pointwise" if pointwise else "generic")
-                self._scan = torch.compile(fn, dynamic=False) if pointwise else fn
+                fn = functools.partial(tri_scan, mode="pointwise" if pointwise else "generic")
+                self._zsolve = torch.compile(fn, dynamic=False) if pointwise else fn
+                self._zargs = (t(-deni * lo3)[..., None], sb, sc)
+            else:                                       # 'thomas': the loop, eager; 'sweep': compiled
+                sweep = compiled and method == "sweep"
+                self._zsolve = torch.compile(tri_sweep, dynamic=False, options=options or None) if sweep else tri_sweep
+                self._zargs = (t(-lo)[:, None, None, None], sb, sc)
 
     def solve(self, f, overwrite: bool = False):
         """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
         the caller): every field-sized buffer saved is 4-8 bytes per grid point."""
-        B, n = f.shape[0], self.nz
         if self.method == "eig":
             g = zmatmul(self.Vi, f)
             gh = torch.fft.rfft2(g)
@@ -544,31 +533,15 @@ class Poisson:
             torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=out)   # unscaled: 1/N is in inv
             del gh
             return zmatmul(self.V, out)
-        if self.method == "sweep":
-            fh = torch.view_as_real(torch.fft.rfft2(f))
-            ph = self._sweep(fh, self.sm, self.sb, self.sc)
-            del fh
-            # the (0, 0) mode was pinned at phi[0] = 0: move it to zero volume mean (in place, in
-            # eager code: inside the compiled pass it would cost a copy of the whole spectrum)
-            p00 = ph[:, :, 0, 0, :]
-            p00 -= (p00 * self.wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
-            out = f if overwrite else torch.empty_like(f)
-            return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx), out=out)
-        if self.method == "scan":
-            fh = torch.view_as_real(torch.fft.rfft2(f))
-            ph = self._scan(fh, self.sa, self.sb, self.sc, self.wz)
-            return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx))
-        fh = torch.fft.rfft2(f)
-        fh[:, 0, 0, 0] = 0.0
-        y = [None] * n
-        y[0] = fh[:, 0] * self.deni[0]
-        for k in range(1, n):
-            y[k] = (fh[:, k] - self.lo[k] * y[k - 1]) * self.deni[k]
-        for k in range(n - 2, -1, -1):
-            y[k] = y[k] - self.cp[k] * y[k + 1]
-        ph = torch.stack(y, dim=1)
-        ph[:, :, 0, 0] -= (ph[:, :, 0, 0] * self.wz).sum(dim=1, keepdim=True)
-        return torch.fft.irfft2(ph, s=(self.ny, self.nx))
+        fh = torch.view_as_real(torch.fft.rfft2(f))
+        ph = self._zsolve(fh, *self._zargs)
+        del fh
+        # the (0, 0) mode was pinned at phi[0] = 0: move it to zero volume mean (in place, in
+        # eager code: inside a compiled pass it would cost a copy of the whole spectrum)
+        p00 = ph[:, :, 0, 0, :]
+        p00 -= (p00 * self.wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
+        out = f if overwrite else torch.empty_like(f)
+        return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx), out=out)
 
 
 # ----------------------------------------------------------------------------------
