@@ -709,8 +709,8 @@ def load_checkpoint(path, allow_pickle=False):
 
 def git_commit():
     try:
-        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=40"], cwd=os.path.dirname(os.path.abspath(__file__)),
-                             capture_output=True, text=True, timeout=10)
+        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=40"],
+                             cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True, timeout=10)
         return out.stdout.strip() or "unknown"
     except Exception:
         return "unknown"
