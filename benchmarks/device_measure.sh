@@ -4,6 +4,7 @@
 #   PROFILE kernel profile of the paper grid, fp32, B=1
 #   ES      a paper field tiled from the mfu field, then one short ES generation (time per actuation)
 #   EVAL    the four-case evaluation on the paper domain over short windows (timing)
+#   PAPEROPP noctrl + opposition (re-sensed every step) on the paper domain, the paper's 100 t.u.
 #   OPP     opposition held (every 0) vs continuous (every 1) on the mfu, window WOPP t.u.
 #   MARL    a one-episode pretraining chunk on the mfu (throughput)
 # Small results are packed into $OUT/results.tgz (the device returns at most 8 files). Needs
@@ -24,7 +25,7 @@ if [ "${PROFILE:-1}" = 1 ]; then
   timeout 40 python benchmarks/solver_bench.py --profile > $R/profile.txt 2>&1; el "profile rc=$?"
 fi
 [ -f runs/random_policy.pt ] || python -c "import policy as P; P.save_policy('runs/random_policy.pt', P.PolicyNet(), {'note': 'random init, timing only'})"
-if [ "${ES:-1}" = 1 ] || [ "${EVAL:-0}" = 1 ]; then
+if [ "${ES:-1}" = 1 ] || [ "${EVAL:-0}" = 1 ] || [ "${PAPEROPP:-0}" = 1 ]; then
   timeout 60 python solver.py --preset paper --init runs/fields/mfu_field.h5 --tile 4 4 --time ${TILE_T:-0.085} \
     --out runs/paper_tile > $R/tile.log 2>&1; el "tile rc=$?"
   cp runs/paper_tile/field.h5 runs/fields/paper_field.h5
@@ -38,6 +39,11 @@ if [ "${EVAL:-0}" = 1 ]; then
   timeout 80 python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 --settle 0.425 \
     --window-learnt 8.5 --window-baseline 4.25 --block-min 1 --no-progress \
     --gru-marl runs/random_policy.pt --es runs/random_policy.pt --out runs/eval_timing > $R/eval_timing.log 2>&1; el "eval rc=$?"
+fi
+if [ "${PAPEROPP:-0}" = 1 ]; then
+  timeout 200 python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 \
+    --cases noctrl,opposition --no-progress --out runs/eval_opp > $R/eval_opp.log 2>&1; el "paper opposition rc=$?"
+  cp runs/eval_opp/summary.json $R/opp_summary.json 2>/dev/null
 fi
 if [ "${OPP:-0}" = 1 ]; then
   for E in 0 1; do
@@ -54,7 +60,7 @@ if [ "${MARL:-0}" = 1 ]; then
   cp runs/marl_tp/summary.json $R/marl_summary.json 2>/dev/null
 fi
 tar czf $OUT/results.tgz -C $R .
-for f in bench.log es_timing.log eval_timing.log marl.log; do [ -f $R/$f ] && { echo "== $f"; grep -v "^[{|]" $R/$f | tail -4; }; done
+for f in bench.log es_timing.log eval_timing.log eval_opp.log marl.log; do [ -f $R/$f ] && { echo "== $f"; grep -v "^[{|]" $R/$f | tail -4; }; done
 [ -f $R/bench.log ] && grep "^|" $R/bench.log
 [ -f $R/profile.txt ] && grep -A16 "Name" $R/profile.txt | cut -c1-75,150-230
 true

@@ -17,6 +17,7 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import policy as P  # noqa: E402
 import solver as S  # noqa: E402
 
 
@@ -75,15 +76,15 @@ def main():
         flow.project()
         flow.record = True
         alive = [True] * len(members)
+        opposition = P.Opposition()
         t0 = time.time()
         for n in range(nact):
             def sense():
-                _, wd = flow.detection_plane()
-                ww = -wd
+                ww = opposition.act(*flow.detection_plane())[0]
                 for b, m in enumerate(members):
                     if m == "noctrl" or not alive[b]:
                         ww[b] = 0
-                return ww - ww.mean((-2, -1), keepdim=True)
+                return ww
             if "every1" in members:
                 for s in range(50):
                     ww = sense()
