@@ -380,10 +380,6 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
         _, Cu, Cw, gw = cn
         us, vs = apply_band(Cu, us), apply_band(Cu, vs)
         ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
-    elif cn is not None and cn[0] == "sweep":            # ("sweep", u coefficients, w coefficients, g_w)
-        _, su, sw, gw = cn
-        us, vs = tri_sweep(us, *su), tri_sweep(vs, *su)
-        ws = tri_sweep(ws, *sw) + gw * ww.unsqueeze(1)
     elif cn is not None:                                 # ("scan", u coefficients, w coefficients, g_w, mode)
         _, su, sw, gw, mode = cn
         us, vs = tri_scan(us, *su, mode=mode), tri_scan(vs, *su, mode=mode)
@@ -634,10 +630,13 @@ class Channel:
             if self.cn_band is not None:
                 s["cn"] = ("band", t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
             elif self.cn_mode == "sweep":
+                # not fused into the predictor: its own compiled kernel (one graph serves u, v,
+                # w and the three substeps), so the ~2 Nz-statement sweep is compiled once and
+                # reads a materialised u* plane by plane instead of inlining the predictor's stencil
                 def co(T):
                     a, b, c = thomas_coefficients(T)
                     return col(a / b), col(b), col(c)
-                s["cn"] = ("sweep", co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw), s["gw"])
+                s["sweep"] = (co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw))
             elif self.cn_mode == "scan":
                 smode = "pointwise" if self.use_compile and on_cuda else "generic"
                 co = lambda T: tuple(col(x) for x in thomas_coefficients(T))
@@ -657,6 +656,7 @@ class Channel:
         self._graph = None
         self._pred, self._div, self._corr, self._speedf = rk_predictor, divergence, correct, max_speed
         self._psum = plane_sums
+        self._cnz = tri_sweep
         if self.use_compile:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
@@ -664,6 +664,7 @@ class Channel:
             comp = functools.partial(torch.compile, dynamic=False, options=compile_options(cfg) or None)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
+            self._cnz = comp(tri_sweep)
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
@@ -756,9 +757,13 @@ class Channel:
         ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
         gw = None
         if cfg.implicit_z and s["cn"] is None:
-            us = zmatmul(s["Mu"], us)
-            vs = zmatmul(s["Mu"], vs)
-            ws = zmatmul(s["Mw"], ws)
+            if "sweep" in s:
+                su, sw = s["sweep"]
+                us, vs, ws = self._cnz(us, *su), self._cnz(vs, *su), self._cnz(ws, *sw)
+            else:
+                us = zmatmul(s["Mu"], us)
+                vs = zmatmul(s["Mu"], vs)
+                ws = zmatmul(s["Mw"], ws)
             gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F

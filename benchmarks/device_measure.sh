@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call of GPU measurements, every stage time-boxed and switchable (1 = run):
 #   BENCH   solver rows of benchmarks/solver_bench.py --plan "$PLAN" (CHECK=0 skips its eager check)
-#   PROFILE kernel profile of the paper grid, fp32, B=1
+#   PROFILE kernel profile of the paper grid, fp32, B=1 (env POISSON, CN: the z-solves; PROFILE_S)
 #   ES      a paper field tiled from the mfu field, then one short ES generation (time per actuation)
 #   EVAL    the four-case evaluation on the paper domain over short windows (timing)
 #   PAPEROPP noctrl + opposition (re-sensed every step) on the paper domain, the paper's 100 t.u.
@@ -22,7 +22,7 @@ if [ "${BENCH:-1}" = 1 ]; then
   timeout ${BENCH_S:-150} python benchmarks/solver_bench.py $NOCHECK --plan "$PLAN" --out $R > $R/bench.log 2>&1; el "bench rc=$?"
 fi
 if [ "${PROFILE:-1}" = 1 ]; then
-  timeout 40 python benchmarks/solver_bench.py --profile > $R/profile.txt 2>&1; el "profile rc=$?"
+  timeout ${PROFILE_S:-40} python benchmarks/solver_bench.py --profile > $R/profile.txt 2>&1; el "profile rc=$?"
 fi
 [ -f runs/random_policy.pt ] || python -c "import policy as P; P.save_policy('runs/random_policy.pt', P.PolicyNet(), {'note': 'random init, timing only'})"
 if [ "${ES:-1}" = 1 ] || [ "${EVAL:-0}" = 1 ] || [ "${PAPEROPP:-0}" = 1 ]; then

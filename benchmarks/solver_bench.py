@@ -32,8 +32,10 @@ def copy_bandwidth():
 
 
 def time_steps(flow, n):
+    t0 = time.time()
     flow.advance(3)                                    # compile / capture / warm up
     torch.cuda.synchronize()
+    flow.warmup_s = time.time() - t0
     s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
     s.record()
     flow.advance(n)
@@ -72,6 +74,7 @@ def run(preset, dtype, batch, variant, n=60):
     flow = S.Channel(cfg, batch=batch, device="cuda", dtype=dtype)
     flow.init_laminar(noise=0.2, vortices=0.2)
     ms = time_steps(flow, n)
+    warm = flow.warmup_s
     peak = torch.cuda.max_memory_allocated() - base     # includes compile/warm-up transients
     # steady state of a long run: the fields plus the CUDA graph's private pool, which stays
     # reserved (not "allocated") between replays; empty_cache drops the warm-up's cached blocks
@@ -86,7 +89,7 @@ def run(preset, dtype, batch, variant, n=60):
     torch.cuda.empty_cache()
     return dict(preset=preset, dtype=str(dtype).split(".")[-1], batch=batch, variant=variant,
                 ms_per_step=ms, ns_per_point=1e6 * ms / npts, peak_bytes_per_point=peak / npts,
-                resident_bytes_per_point=resident / npts,
+                resident_bytes_per_point=resident / npts, warmup_s=warm,
                 ok=ok, max_div=div)
 
 
@@ -115,7 +118,8 @@ def main():
                     "(e.g. paper:float32:1:compile+graph); overrides --quick/--variants")
     a = ap.parse_args()
     if a.profile:
-        cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "eig"))
+        cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "eig"),
+                              cn_solve=os.environ.get("CN", "auto"))
         flow = S.Channel(cfg, batch=1, device="cuda", dtype=torch.float32)
         flow.init_laminar(noise=0.2, vortices=0.2)
         flow.advance(5)
