@@ -546,6 +546,7 @@ class Poisson:
 # inductor options for the solver's compiled passes (benchmarks/solver_bench.py tries some,
 # e.g. a larger max_fusion_size so the predictor becomes one kernel; empty = defaults)
 COMPILE_OPTIONS: dict = {}
+SWEEP_OPTIONS: dict = {}        # extra options for the compiled Thomas sweeps only (e.g. launch tuning)
 
 
 def compile_options(cfg) -> dict:
@@ -598,7 +599,7 @@ class Channel:
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
         self.poisson = Poisson(g, self.device, dtype, cfg.poisson, compiled=self.use_compile,
-                               options=compile_options(cfg))
+                               options={**compile_options(cfg), **SWEEP_OPTIONS})
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
         # and the wall-velocity profile g_w = c M b for w
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
@@ -664,7 +665,7 @@ class Channel:
             comp = functools.partial(torch.compile, dynamic=False, options=compile_options(cfg) or None)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
-            self._cnz = comp(tri_sweep)
+            self._cnz = torch.compile(tri_sweep, dynamic=False, options={**compile_options(cfg), **SWEEP_OPTIONS})
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------

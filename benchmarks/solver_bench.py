@@ -54,17 +54,26 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "bigfuse": (True, True, "eig", "auto"), "autotune": (True, True, "eig", "auto"),
     "sweep": (True, True, "eig", "sweep"), "psweep": (True, True, "sweep", "auto"),
     "allsweep": (True, True, "sweep", "sweep"), "allsweep+cd": (True, True, "sweep", "sweep"),
+    "sweep+cd": (True, True, "eig", "sweep"), "sweep+at": (True, True, "eig", "sweep"),
+    "allsweep+swcd": (True, True, "sweep", "sweep"),
 }
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512},
            "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
            "allsweep+cd": {"coordinate_descent_tuning": True}}
+# options for the compiled Thomas sweeps only (their launch configuration: one thread per column
+# needs a smaller block than inductor's default 512-element one)
+SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True, "triton.autotune_pointwise": True},
+              "allsweep+swcd": {"coordinate_descent_tuning": True, "triton.autotune_pointwise": True},
+              "sweep+at": {"triton.autotune_pointwise": True}}
 
 
 def run(preset, dtype, batch, variant, n=60):
     compile_, graph, poisson, cn = VARIANTS[variant]
     S.COMPILE_OPTIONS.clear()
     S.COMPILE_OPTIONS.update(OPTIONS.get(variant, {}))
+    S.SWEEP_OPTIONS.clear()
+    S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(variant, {}))
     cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn)
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()
@@ -118,6 +127,7 @@ def main():
                     "(e.g. paper:float32:1:compile+graph); overrides --quick/--variants")
     a = ap.parse_args()
     if a.profile:
+        S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(os.environ.get("SWEEP_VARIANT", ""), {}))
         cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "eig"),
                               cn_solve=os.environ.get("CN", "auto"))
         flow = S.Channel(cfg, batch=1, device="cuda", dtype=torch.float32)
