@@ -77,13 +77,14 @@ class Config:
     dt: float = 0.0085          # fixed time step (paper: 0.0085, 50 steps per actuation)
     det_index: int = 20         # detection plane, CaNS 1-based index k: u at zc[k-1], w at zf[k]
     implicit_z: bool = True     # Crank-Nicolson wall-normal diffusion (paper's build); False = explicit
-    poisson: str = "eig"        # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
+    poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
                                 # (loop over z), 'sweep' (that loop unrolled, fused by the compiler)
-                                # or 'scan' (Thomas as associative scans; compiled on CUDA)
+                                # or 'scan' (Thomas as associative scans; compiled on CUDA);
+                                # 'auto' = sweep for compiled CUDA runs, eig elsewhere
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
                                 # (matmul), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
-                                # loop unrolled, fused by the compiler); 'auto' = band for
-                                # compiled CPU runs, dense on CUDA and eager
+                                # loop unrolled, fused by the compiler); 'auto' = sweep for
+                                # compiled CUDA runs, band for compiled CPU runs, dense eager
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
@@ -107,8 +108,8 @@ class Config:
             raise SolverError("lengths, re_b and dt must be positive")
         if not 1 <= self.det_index <= self.nz - 1:
             raise SolverError(f"det_index={self.det_index} outside 1..{self.nz - 1}")
-        if self.poisson not in ("eig", "thomas", "scan", "sweep"):
-            raise SolverError(f"poisson='{self.poisson}': choose 'eig', 'thomas', 'scan' or 'sweep'")
+        if self.poisson not in ("auto", "eig", "thomas", "scan", "sweep"):
+            raise SolverError(f"poisson='{self.poisson}': choose 'auto', 'eig', 'thomas', 'scan' or 'sweep'")
         if self.gr < 0:
             raise SolverError("gr must be >= 0")
         if self.cn_solve not in ("auto", "band", "dense", "scan", "sweep"):
@@ -367,6 +368,24 @@ def tri_sweep(r, m, b, c):
     return torch.stack(x, dim=1)
 
 
+def tri_sweep_lu(r, lo, up, deni):
+    """The Poisson's z-solve per wavenumber pair: Thomas from its pivots alone,
+    y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - up_k deni_k x_k+1 (lo, up: the z-only off-diagonals,
+    (Nz, 1, 1, 1); deni = 1/pivot per wavenumber pair, (Nz, Ny, Nx/2+1, 1), computed once in
+    float64). One spectrum-sized coefficient array instead of two, so the compiled kernel reads
+    r and deni once and writes x once. (Pivots made on the fly in the working precision would
+    need no array at all, but cost float32 runs 1e-5 relative error at the low wavenumbers.)"""
+    n = r.shape[1]
+    y = [r[:, 0] * deni[0]]
+    for k in range(1, n):
+        y.append((r[:, k] - lo[k] * y[k - 1]) * deni[k])
+    x = [None] * n
+    x[n - 1] = y[n - 1]
+    for k in range(n - 2, -1, -1):
+        x[k] = y[k] - up[k] * deni[k] * x[k + 1]
+    return torch.stack(x, dim=1)
+
+
 def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
     """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
@@ -460,8 +479,8 @@ class Poisson:
     'scan': the same Thomas sweeps written as two linear recurrences (y_k = a_k y_k-1 + b_k)
     and evaluated by a parallel associative scan, which torch.compile turns into one
     memory-bound kernel per sweep on the GPU (eager elsewhere).
-    'sweep': the same loop compiled when the solver is, so the unrolled z-solve of the
-    spectrum can become one kernel over the wavenumber pairs."""
+    'sweep': the same loop (tri_sweep_lu) compiled when the solver is: one memory-bound kernel
+    over the wavenumber pairs, a thread per column."""
 
     def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False, options=None):
         cfg = grid.cfg
@@ -499,23 +518,26 @@ class Poisson:
             up3 = np.broadcast_to(up[:, None, None], di.shape).copy()
             # the singular (0,0) mode: pin phi[0] = 0, the mean is removed afterwards
             di[0, 0, 0], up3[0, 0, 0] = 1.0, 0.0
-            den, cp = thomas_sweeps(lo3, di, up3)
             t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
             self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
+            den, cp = thomas_sweeps(lo3, di, up3)
             deni = 1.0 / den
             deni[0, 0, 0] = 0.0                         # the pinned row: phi[0] of the (0,0) mode = 0
             # coefficients per wavenumber pair, (..., 1) so they broadcast over the real/imaginary
             # pair of the spectrum's real view; one z-solve function for the three methods
-            sb, sc = t(deni)[..., None], t(-cp)[..., None]
+            sb = t(deni)[..., None]
             if method == "scan":
                 pointwise = compiled and torch.device(device).type == "cuda"
                 fn = functools.partial(tri_scan, mode="pointwise" if pointwise else "generic")
                 self._zsolve = torch.compile(fn, dynamic=False) if pointwise else fn
-                self._zargs = (t(-deni * lo3)[..., None], sb, sc)
+                self._zargs = (t(-deni * lo3)[..., None], sb, t(-cp)[..., None])
             else:                                       # 'thomas': the loop, eager; 'sweep': compiled
-                sweep = compiled and method == "sweep"
-                self._zsolve = torch.compile(tri_sweep, dynamic=False, options=options or None) if sweep else tri_sweep
-                self._zargs = (t(-lo)[:, None, None, None], sb, sc)
+                fn = tri_sweep_lu
+                if compiled and method == "sweep":
+                    fn = torch.compile(fn, dynamic=False, options=options or None)
+                self._zsolve = fn
+                z4 = lambda a: t(a).view(-1, 1, 1, 1)
+                self._zargs = (z4(lo), z4(up), sb)
 
     def solve(self, f, overwrite: bool = False):
         """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
@@ -549,15 +571,16 @@ COMPILE_OPTIONS: dict = {}
 SWEEP_OPTIONS: dict = {}        # extra options for the compiled Thomas sweeps only (e.g. launch tuning)
 
 
-def compile_options(cfg) -> dict:
-    """inductor options of the compiled passes: an unrolled Thomas sweep is ~2 Nz nodes, which
-    inductor's default max_fusion_size (64) would cut into ~Nz/5 kernels, each boundary a
-    round trip of the sweep's intermediate planes through memory; COMPILE_OPTIONS override."""
-    # (and one launch configuration: autotuning several, each a long compile of the ~200-statement
-    # kernel, is the suspected reason the first GPU try did not finish compiling in 205 s)
-    opts = ({"max_fusion_size": 4 * cfg.nz + 64, "triton.autotune_pointwise": False}
-            if "sweep" in (cfg.cn_solve, cfg.poisson) else {})
-    return {**opts, **COMPILE_OPTIONS}
+def compile_options(cfg=None) -> dict:
+    """inductor options of the compiled passes (COMPILE_OPTIONS); with cfg, those of the
+    compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes, which inductor's default
+    max_fusion_size (64) would cut into many kernels, each boundary a round trip of the sweep's
+    planes through memory; SWEEP_OPTIONS override. (Pointwise autotuning stays on: its
+    256-element block, a thread per column, ran the CN sweep at 20 us on the H100 where the
+    untuned 512-element one, four columns a thread, took 96 us.)"""
+    if cfg is None:
+        return dict(COMPILE_OPTIONS)
+    return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, **SWEEP_OPTIONS}
 
 
 RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
@@ -598,16 +621,20 @@ class Channel:
             wmask=col(np.r_[np.ones(n - 1), 0.0]),
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        self.poisson = Poisson(g, self.device, dtype, cfg.poisson, compiled=self.use_compile,
-                               options={**compile_options(cfg), **SWEEP_OPTIONS})
+        # 'auto': the Thomas sweeps where they measured fastest (compiled, H100: CN sweep 20 us a
+        # field against the 50 us SGEMM); the band for compiled CPU runs; dense/eig eager
+        compiled_cuda = self.use_compile and on_cuda
+        self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else ("sweep" if compiled_cuda else "eig")
+        self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
+                               options=compile_options(cfg))
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
         # and the wall-velocity profile g_w = c M b for w
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
         cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
         Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
-        # 'auto': the band where it measured faster (compiled CPU: 23 vs 59 ms/step fp32 mfu); on
-        # the H100 its 2b+1 shifted plane loads are L2-bound and slower than the dense GEMM
-        auto = "band" if self.use_compile and not on_cuda else "dense"
+        # (the band measured faster on the compiled CPU: 23 vs 59 ms/step fp32 mfu; on the H100
+        # its 2b+1 shifted plane loads are L2-bound and slower than the dense GEMM)
+        auto = "sweep" if compiled_cuda else ("band" if self.use_compile else "dense")
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
         self.cn_mode = mode if cfg.implicit_z else "explicit"
         self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) if mode == "band" else None
@@ -662,10 +689,10 @@ class Channel:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
             torch._dynamo.config.recompile_limit = max(64, torch._dynamo.config.recompile_limit)
-            comp = functools.partial(torch.compile, dynamic=False, options=compile_options(cfg) or None)
+            comp = functools.partial(torch.compile, dynamic=False, options=compile_options() or None)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
-            self._cnz = torch.compile(tri_sweep, dynamic=False, options={**compile_options(cfg), **SWEEP_OPTIONS})
+            self._cnz = torch.compile(tri_sweep, dynamic=False, options=compile_options(cfg))
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
@@ -1173,7 +1200,7 @@ class RunArgs:
     nz: int = 0                  # override the preset's wall-normal cells (0: keep)
     gr: float = -1.0             # override the preset's stretching (-1: keep)
     explicit_z: bool = False     # fully explicit diffusion instead of Crank-Nicolson in z
-    poisson: str = "eig"         # 'eig' or 'thomas'
+    poisson: str = "auto"        # auto, eig, sweep or thomas
     compile: bool = False        # torch.compile on the CPU too (on CUDA it is always on): ~3x faster after ~40 s
     save_every: float = 50.0     # write field.h5 every this many time units (resumable)
     resume: bool = False         # continue from OUT/field.h5 if present
@@ -1196,7 +1223,8 @@ def _parse(argv=None) -> RunArgs:
         "nz": "override the preset's wall-normal cell count (0 keeps it)",
         "gr": "override the preset's wall-normal stretching (-1 keeps it)",
         "explicit_z": "treat wall-normal diffusion explicitly (default: Crank-Nicolson)",
-        "poisson": "z-direction Poisson solve: eig (dense eigen-basis) or thomas",
+        "poisson": "z-direction Poisson solve: auto (sweep on CUDA, eig on the CPU), eig (dense eigen-basis), "
+                   "sweep (compiled Thomas) or thomas (eager loop)",
         "compile": "torch.compile the stencils on the CPU as well (always on with CUDA); pays off after a few "
                    "hundred steps",
         "save_every": "time units between restart files",

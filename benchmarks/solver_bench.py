@@ -46,8 +46,9 @@ def time_steps(flow, n):
 
 
 VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolson z-solve)
-    "eager": (False, False, "eig", "auto"), "compile": (True, False, "eig", "auto"),
-    "compile+graph": (True, True, "eig", "auto"), "graph": (False, True, "eig", "auto"),
+    "eager": (False, False, "auto", "auto"), "compile": (True, False, "auto", "auto"),
+    "compile+graph": (True, True, "auto", "auto"), "graph": (False, True, "auto", "auto"),
+    "v5": (True, True, "eig", "dense"),                # the default before the sweeps (session 3)
     "thomas": (True, True, "thomas", "auto"), "scan": (True, True, "scan", "auto"),
     "band": (True, True, "eig", "band"), "dense": (True, True, "eig", "dense"),
     "cnscan": (True, True, "eig", "scan"), "allscan": (True, True, "scan", "scan"),
@@ -128,7 +129,7 @@ def main():
     a = ap.parse_args()
     if a.profile:
         S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(os.environ.get("SWEEP_VARIANT", ""), {}))
-        cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "eig"),
+        cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "auto"),
                               cn_solve=os.environ.get("CN", "auto"))
         flow = S.Channel(cfg, batch=1, device="cuda", dtype=torch.float32)
         flow.init_laminar(noise=0.2, vortices=0.2)

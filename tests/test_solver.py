@@ -115,6 +115,21 @@ def test_poisson_methods_identical_on_random_rhs(method):
     assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
 
 
+@pytest.mark.parametrize("method", ["eig", "sweep", "scan"])
+def test_poisson_float32_accuracy_on_stretched_grid(method):
+    """In float32 every z-solve stays at round-off of the float64 solve on the paper's z-grid
+    (gr 1.8, 100 cells), the low wavenumbers included: pivots made in the working precision
+    instead of from float64 would miss this by 20x."""
+    cfg = S.Config(**{**S.Config.preset("paper").__dict__, "nx": 16, "ny": 16})
+    g = S.Grid(cfg)
+    gen = torch.Generator().manual_seed(0)
+    f = torch.randn(1, cfg.nz, cfg.ny, cfg.nx, dtype=F64, generator=gen)
+    f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum() / (g.dzf.sum() * cfg.nx * cfg.ny)
+    ref = S.Poisson(g, "cpu", F64, "eig").solve(f)
+    p = S.Poisson(g, "cpu", torch.float32, method).solve(f.float()).double()
+    assert float((p - ref).abs().max() / ref.abs().max()) < 2e-6
+
+
 def test_divergence_free_after_every_substep_with_transpiration():
     cfg = small()
     f = random_flow(cfg, batch=2)
