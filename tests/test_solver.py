@@ -394,17 +394,19 @@ def test_reset_member_after_blowup_is_clean():
 
 
 
-def test_compiled_path_equals_eager():
-    """The GPU code path (torch.compile'd fused stencils, banded CN, in-place state updates),
-    compiled here for the CPU, computes the eager flow to round-off."""
-    cfg = small(nz=24, dt=0.0085)
+@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep")])
+def test_compiled_path_equals_eager(cn, poisson):
+    """The GPU code path (torch.compile'd fused stencils, in-place state updates; the banded CN
+    of compiled CPU runs, or the unrolled Thomas sweeps of compiled CUDA runs, which write u*
+    into the state buffers), compiled here for the CPU, computes the eager flow to round-off."""
+    cfg = small(nz=24, dt=0.0085, cn_solve=cn, poisson=poisson)
     out = []
     for comp in (False, True):
         f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=9)
         f.set_wall_velocity(random_wall(cfg, batch=2))
         f.advance(3)
         out.append((f.u.clone(), f.p.clone(), f.pop_log()["dpdx"]))
-    assert f.cn_mode == "band"
+    assert f.cn_mode == ("band" if cn == "auto" else "sweep")
     for a, b in zip(*out):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
