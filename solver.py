@@ -368,13 +368,6 @@ def tri_sweep(r, m, b, c):
     return torch.stack(x, dim=1)
 
 
-def tri_sweep_into(out, r, m, b, c):
-    """tri_sweep written into out (not r): the Crank-Nicolson solve stores u* into the state
-    buffer u, whose old values the predictor has consumed, so u* and its solve never coexist
-    with a third field-sized buffer (12 bytes per grid point fewer in float32)."""
-    out.copy_(tri_sweep(r, m, b, c))
-
-
 def tri_sweep_lu(r, lo, up, deni):
     """The Poisson's z-solve per wavenumber pair: Thomas from its pivots alone,
     y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - up_k deni_k x_k+1 (lo, up: the z-only off-diagonals,
@@ -426,10 +419,8 @@ def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: b
     """Projection u = u* - f12 grad(phi), the uniform body force's velocity increment
     forcing*g_u(z), and the pressure update p += phi - (nu f12/2) D_z phi (CaNS
     correc.f90, updatep.f90), written in place into u, v, w, p (the state buffers: no copies,
-    and a CUDA graph's outputs are its inputs); u = v = w = None: into us, vs, ws (the implicit
-    solve already put u* in the state buffers). gw, ww: ws += gw*ww first, as in divergence."""
+    and a CUDA graph's outputs are its inputs). gw, ww: ws += gw*ww first, as in divergence."""
     dxi, dyi, dzci, dzfi = c["dxi"], c["dyi"], c["dzci"], c["dzfi"]
-    u, v, w = (us if u is None else u), (vs if v is None else v), (ws if w is None else w)
     if gw is not None:
         ws = ws + gw * ww.unsqueeze(1)
     dphz = torch.cat([phi[:, 1:] - phi[:, :-1], torch.zeros_like(phi[:, :1])], dim=1)
@@ -693,7 +684,7 @@ class Channel:
         self._graph = None
         self._pred, self._div, self._corr, self._speedf = rk_predictor, divergence, correct, max_speed
         self._psum = plane_sums
-        self._cnz = tri_sweep_into
+        self._cnz = tri_sweep
         if self.use_compile:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
@@ -701,7 +692,7 @@ class Channel:
             comp = functools.partial(torch.compile, dynamic=False, options=compile_options() or None)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
-            self._cnz = torch.compile(tri_sweep_into, dynamic=False, options=compile_options(cfg))
+            self._cnz = torch.compile(tri_sweep, dynamic=False, options=compile_options(cfg))
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
@@ -792,23 +783,20 @@ class Channel:
         # float64 and free of the solve's float32 rounding (elementwise products and sums:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
         ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
-        gw, into = None, (u, v, w)
+        gw = None
         if cfg.implicit_z and s["cn"] is None:
-            # the z-solve writes u* into the state buffers (their old values are consumed), so
-            # the predictor's output is freed here and the correction updates u* in place
             if "sweep" in s:
                 su, sw = s["sweep"]
-                self._cnz(u, us, *su), self._cnz(v, vs, *su), self._cnz(w, ws, *sw)
+                us, vs, ws = self._cnz(us, *su), self._cnz(vs, *su), self._cnz(ws, *sw)
             else:
-                zmatmul(s["Mu"], us, out=u)
-                zmatmul(s["Mu"], vs, out=v)
-                zmatmul(s["Mw"], ws, out=w)
-            us, vs, ws, into = u, v, w, (None, None, None)
+                us = zmatmul(s["Mu"], us)
+                vs = zmatmul(s["Mu"], vs)
+                ws = zmatmul(s["Mw"], ws)
             gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
         phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw), overwrite=True)
-        self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], *into,
+        self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w,
                    cfg.implicit_z, gw, ww)
         del us, vs, ws, phi
         # U_b of the new state (in place: graph-safe)
