@@ -80,7 +80,7 @@ class Config:
     poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
                                 # (loop over z), 'sweep' (that loop unrolled, fused by the compiler)
                                 # or 'scan' (Thomas as associative scans; compiled on CUDA);
-                                # 'auto' = sweep for compiled CUDA runs, eig elsewhere
+                                # 'auto' = eig (the fastest measured; the sweep is untimed on the GPU)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
                                 # (matmul), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
                                 # loop unrolled, fused by the compiler); 'auto' = sweep for
@@ -621,10 +621,11 @@ class Channel:
             wmask=col(np.r_[np.ones(n - 1), 0.0]),
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        # 'auto': the Thomas sweeps where they measured fastest (compiled, H100: CN sweep 20 us a
-        # field against the 50 us SGEMM); the band for compiled CPU runs; dense/eig eager
+        # 'auto': what measured fastest. CN: the Thomas sweep for compiled CUDA runs (H100: 20 us a
+        # field against the 50 us SGEMM), the band for compiled CPU runs, dense eager. Poisson:
+        # the eigen basis (the one-array sweep, tri_sweep_lu, is not yet timed on the GPU)
         compiled_cuda = self.use_compile and on_cuda
-        self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else ("sweep" if compiled_cuda else "eig")
+        self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else "eig"
         self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
                                options=compile_options(cfg))
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
@@ -1223,8 +1224,8 @@ def _parse(argv=None) -> RunArgs:
         "nz": "override the preset's wall-normal cell count (0 keeps it)",
         "gr": "override the preset's wall-normal stretching (-1 keeps it)",
         "explicit_z": "treat wall-normal diffusion explicitly (default: Crank-Nicolson)",
-        "poisson": "z-direction Poisson solve: auto (sweep on CUDA, eig on the CPU), eig (dense eigen-basis), "
-                   "sweep (compiled Thomas) or thomas (eager loop)",
+        "poisson": "z-direction Poisson solve: auto (= eig), eig (dense eigen-basis), "
+                   "sweep (Thomas, compiled with the solver) or thomas (eager loop)",
         "compile": "torch.compile the stencils on the CPU as well (always on with CUDA); pays off after a few "
                    "hundred steps",
         "save_every": "time units between restart files",

@@ -31,11 +31,11 @@ def copy_bandwidth():
     return 2 * a.numel() * 4 / ts[len(ts) // 2]
 
 
-def time_steps(flow, n):
-    t0 = time.time()
+def time_steps(flow, n, t0=None):
+    t0 = time.time() if t0 is None else t0
     flow.advance(3)                                    # compile / capture / warm up
     torch.cuda.synchronize()
-    flow.warmup_s = time.time() - t0
+    flow.warmup_s = time.time() - t0                   # from t0: construction + first projection too
     s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
     s.record()
     flow.advance(n)
@@ -81,9 +81,10 @@ def run(preset, dtype, batch, variant, n=60):
     torch.cuda.reset_peak_memory_stats()
     base = torch.cuda.memory_allocated()
     base_reserved = torch.cuda.memory_reserved()
+    t0 = time.time()
     flow = S.Channel(cfg, batch=batch, device="cuda", dtype=dtype)
-    flow.init_laminar(noise=0.2, vortices=0.2)
-    ms = time_steps(flow, n)
+    flow.init_laminar(noise=0.2, vortices=0.2)         # its projection compiles the Poisson solve
+    ms = time_steps(flow, n, t0)
     warm = flow.warmup_s
     peak = torch.cuda.max_memory_allocated() - base     # includes compile/warm-up transients
     # steady state of a long run: the fields plus the CUDA graph's private pool, which stays

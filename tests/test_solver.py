@@ -397,8 +397,8 @@ def test_reset_member_after_blowup_is_clean():
 @pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep")])
 def test_compiled_path_equals_eager(cn, poisson):
     """The GPU code path (torch.compile'd fused stencils, in-place state updates; the banded CN
-    of compiled CPU runs, or the unrolled Thomas sweeps of compiled CUDA runs, which write u*
-    into the state buffers), compiled here for the CPU, computes the eager flow to round-off."""
+    of compiled CPU runs, or the unrolled Thomas sweeps: the CN default of compiled CUDA runs,
+    and the Poisson option), compiled here for the CPU, computes the eager flow to round-off."""
     cfg = small(nz=24, dt=0.0085, cn_solve=cn, poisson=poisson)
     out = []
     for comp in (False, True):
