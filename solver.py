@@ -84,7 +84,7 @@ class Config:
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
                                 # (matmul), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
                                 # loop unrolled, fused by the compiler); 'auto' = sweep for
-                                # compiled CUDA runs, band for compiled CPU runs, dense eager
+                                # compiled float32 CUDA runs, band for compiled CPU runs, else dense
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
@@ -621,8 +621,8 @@ class Channel:
             wmask=col(np.r_[np.ones(n - 1), 0.0]),
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        # 'auto': what measured fastest. CN: the Thomas sweep for compiled CUDA runs (H100: 20 us a
-        # field against the 50 us SGEMM), the band for compiled CPU runs, dense eager. Poisson:
+        # 'auto': what measured fastest. CN: the Thomas sweep for compiled float32 CUDA runs (H100:
+        # 20 us a field against the 50 us SGEMM), the band for compiled CPU runs, dense eager. Poisson:
         # the eigen basis (the one-array sweep, tri_sweep_lu, is not yet timed on the GPU)
         compiled_cuda = self.use_compile and on_cuda
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else "eig"
@@ -635,7 +635,9 @@ class Channel:
         Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
         # (the band measured faster on the compiled CPU: 23 vs 59 ms/step fp32 mfu; on the H100
         # its 2b+1 shifted plane loads are L2-bound and slower than the dense GEMM)
-        auto = "sweep" if compiled_cuda else ("band" if self.use_compile else "dense")
+        # (float64 on CUDA keeps the dense GEMM, the one timed: 3.78 ms/step on the H100)
+        auto = ("sweep" if dtype == torch.float32 else "dense") if compiled_cuda else \
+            ("band" if self.use_compile else "dense")
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
         self.cn_mode = mode if cfg.implicit_z else "explicit"
         self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) if mode == "band" else None
