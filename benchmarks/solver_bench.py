@@ -4,11 +4,14 @@ step must move). One call measures every variant and prints a Markdown table.
 
     python benchmarks/solver_bench.py                      # all presets, dtypes, batches
     python benchmarks/solver_bench.py --quick              # paper and mfu, B=1 only
+    python benchmarks/solver_bench.py --isolate --plan paper:float32:1:compile+graph,paper:float32:24:compile+graph
+                                                           # each row in its own process
 """
 import argparse
 import gc
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -104,6 +107,24 @@ def run(preset, dtype, batch, variant, n=60):
                 ok=ok, max_div=div)
 
 
+def run_isolated(preset, dtype, batch, variant, timeout):
+    """One row in a fresh process: its memory figures then start from an empty caching
+    allocator (in one process they depend on how earlier rows' blocks fell: 63 vs 89 B/pt for
+    the same row in session 3), and a row that hangs compiling is killed after `timeout` s
+    instead of blocking the rest."""
+    row = f"{preset}:{str(dtype).split('.')[-1]}:{batch}:{variant}"
+    cmd = [sys.executable, os.path.abspath(__file__), "--no-check", "--plan", row, "--row-only"]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+        if p.returncode == 0 and lines:
+            return json.loads(lines[-1])
+        err = (p.stderr.strip().splitlines() or ["no output"])[-1]
+    except subprocess.TimeoutExpired:
+        err = f"timed out after {timeout} s"
+    return dict(preset=preset, dtype=str(dtype), batch=batch, variant=variant, error=err[:200])
+
+
 def check():
     """The fast path computes the same flow: compile + CUDA graph against eager, float64."""
     ref = S.Channel(S.Config.preset("mfu", compile=False, cuda_graph=False), batch=2, device="cuda")
@@ -127,6 +148,10 @@ def main():
     ap.add_argument("--no-check", action="store_true", help="skip the compile+graph vs eager check")
     ap.add_argument("--plan", default="", help="explicit rows preset:dtype:batch:variant,... "
                     "(e.g. paper:float32:1:compile+graph); overrides --quick/--variants")
+    ap.add_argument("--isolate", action="store_true",
+                    help="run every row in its own process (clean memory figures; hung rows are killed)")
+    ap.add_argument("--row-timeout", type=float, default=300.0, help="seconds per row with --isolate")
+    ap.add_argument("--row-only", action="store_true", help=argparse.SUPPRESS)   # child of --isolate
     a = ap.parse_args()
     if a.profile:
         S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(os.environ.get("SWEEP_VARIANT", ""), {}))
@@ -164,22 +189,29 @@ def main():
         dt = {"float32": torch.float32, "float64": torch.float64}
         plan = [(p, dt[d], int(b), v) for p, d, b, v in (row.split(":") for row in a.plan.split(","))]
     for preset, dtype, B, v in plan:
-                    t0 = time.time()
-                    try:
-                        r = run(preset, dtype, B, v)
-                    except Exception as e:  # report and continue: a failed variant is data too
-                        r = dict(preset=preset, dtype=str(dtype), batch=B, variant=v, error=repr(e)[:200])
-                    r["wall_s"] = time.time() - t0
-                    cfg = S.Config.preset(preset)
-                    nb = 4 if dtype == torch.float32 else 8
-                    # floor: 3 substeps x (read u,v,w,p,ru,rv,rw + write the same) per point
-                    r["floor_ms"] = 1e3 * 3 * 14 * nb * B * cfg.nx * cfg.ny * cfg.nz / bw
-                    rows.append(r)
-                    print(json.dumps(r), flush=True)
+        t0 = time.time()
+        if a.isolate:
+            r = run_isolated(preset, dtype, B, v, a.row_timeout)
+        else:
+            try:
+                r = run(preset, dtype, B, v)
+            except Exception as e:  # report and continue: a failed variant is data too
+                r = dict(preset=preset, dtype=str(dtype), batch=B, variant=v, error=repr(e)[:200])
+        r["wall_s"] = time.time() - t0
+        cfg = S.Config.preset(preset)
+        nb = 4 if dtype == torch.float32 else 8
+        # floor: 3 substeps x (read u,v,w,p,ru,rv,rw + write the same) per point
+        r["floor_ms"] = 1e3 * 3 * 14 * nb * B * cfg.nx * cfg.ny * cfg.nz / bw
+        rows.append(r)
+        print(json.dumps(r), flush=True)
+    if a.row_only:                                     # the parent collects the JSON line
+        return
     os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "bench.json"), "w") as fh:
+    tmp = os.path.join(a.out, "bench.json.tmp")
+    with open(tmp, "w") as fh:                         # temp file, then rename: never half a file
         json.dump(dict(device=torch.cuda.get_device_name(), torch=torch.__version__,
                        copy_bandwidth=bw, rows=rows), fh, indent=1)
+    os.replace(tmp, os.path.join(a.out, "bench.json"))
     print("\n| preset | dtype | B | variant | ms/step | ns/pt/step | peak B/pt | resident B/pt | floor ms | ok |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
