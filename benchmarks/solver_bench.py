@@ -95,6 +95,12 @@ def run(preset, dtype, batch, variant, n=60):
     torch.cuda.synchronize()
     torch.cuda.empty_cache()
     resident = torch.cuda.memory_reserved() - base_reserved
+    # what the reserved segments hold: live blocks (the state, the graph's buffers in use at
+    # its end, constants) against free space inside segments (the pool's fragmentation)
+    segs = torch.cuda.memory_snapshot()
+    seg_total = sum(sg["total_size"] for sg in segs)
+    seg_active = sum(bl["size"] for sg in segs for bl in sg["blocks"] if bl["state"] == "active_allocated")
+    seg_sizes = sorted((sg["total_size"] for sg in segs), reverse=True)[:12]
     npts = batch * cfg.nx * cfg.ny * cfg.nz
     ok = bool(flow.healthy.all()) and abs(float(flow.bulk_velocity().max()) - 1) < 1e-5
     div = float(flow.max_divergence().max())
@@ -104,6 +110,8 @@ def run(preset, dtype, batch, variant, n=60):
     return dict(preset=preset, dtype=str(dtype).split(".")[-1], batch=batch, variant=variant,
                 ms_per_step=ms, ns_per_point=1e6 * ms / npts, peak_bytes_per_point=peak / npts,
                 resident_bytes_per_point=resident / npts, warmup_s=warm,
+                segments_bytes_per_point=seg_total / npts, active_bytes_per_point=seg_active / npts,
+                largest_segments_mib=[round(x / 2 ** 20, 1) for x in seg_sizes],
                 ok=ok, max_div=div)
 
 
