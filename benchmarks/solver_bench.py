@@ -95,8 +95,9 @@ def run(preset, dtype, batch, variant, n=60):
     torch.cuda.synchronize()
     torch.cuda.empty_cache()
     resident = torch.cuda.memory_reserved() - base_reserved
-    # what the reserved segments hold: live blocks (the state, the graph's buffers in use at
-    # its end, constants) against free space inside segments (the pool's fragmentation)
+    # what the reserved segments hold: active blocks (state, constants, what stays referenced
+    # after a replay) against the rest (the CUDA graph's intermediates, which its replays
+    # reuse at fixed addresses, plus free space: the pool's fragmentation)
     segs = torch.cuda.memory_snapshot()
     seg_total = sum(sg["total_size"] for sg in segs)
     seg_active = sum(bl["size"] for sg in segs for bl in sg["blocks"] if bl["state"] == "active_allocated")
