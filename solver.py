@@ -575,9 +575,10 @@ def compile_options(cfg=None) -> dict:
     """inductor options of the compiled passes (COMPILE_OPTIONS); with cfg, those of the
     compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes, which inductor's default
     max_fusion_size (64) would cut into many kernels, each boundary a round trip of the sweep's
-    planes through memory; SWEEP_OPTIONS override. (Pointwise autotuning stays on: its
-    256-element block, a thread per column, ran the CN sweep at 20 us on the H100 where the
-    untuned 512-element one, four columns a thread, took 96 us.)"""
+    planes through memory; SWEEP_OPTIONS override. (Pointwise autotuning stays on: the
+    256-element block it picks, two columns a thread, ran the CN sweep at 20 us a field on the
+    H100; the untuned 512-element block, four columns a thread whose forward values spill, cost
+    ~96 us, inferred from the step times.)"""
     if cfg is None:
         return dict(COMPILE_OPTIONS)
     return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, **SWEEP_OPTIONS}
@@ -633,9 +634,8 @@ class Channel:
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
         cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
         Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
-        # (the band measured faster on the compiled CPU: 23 vs 59 ms/step fp32 mfu; on the H100
-        # its 2b+1 shifted plane loads are L2-bound and slower than the dense GEMM)
-        # (float64 on CUDA keeps the dense GEMM, the one timed: 3.78 ms/step on the H100)
+        # the band measured faster on the compiled CPU (23 vs 59 ms/step fp32 mfu) but is L2-bound
+        # on the H100 (2b+1 shifted plane loads); float64 on CUDA keeps the dense GEMM, the one timed
         auto = ("sweep" if dtype == torch.float32 else "dense") if compiled_cuda else \
             ("band" if self.use_compile else "dense")
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
