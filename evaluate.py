@@ -929,8 +929,10 @@ def run(cfg: Config) -> int:
             ww, a = mixed.act(u_d, w_d)
             ww = torch.where(alive[:, None, None], ww, 0.0)  # a diverged member gets no actuation
             flow.set_wall_velocity(ww, check=False)  # every controller is mean-free by construction
-            ww0 = flow.ww.clone()  # the answer to the plane just sensed (opposition may re-set it below)
-            if opp_rows(rows) and 0 < cfg.opposition_every < cfg.steps_per_action:
+            resense = opp_rows(rows) and 0 < cfg.opposition_every < cfg.steps_per_action
+            # the answer to the plane just sensed (a copy only when opposition re-sets it below)
+            ww0 = flow.ww.clone() if resense else flow.ww
+            if resense:
                 # opposition re-senses inside the interval; the other members hold their field
                 opp = torch.tensor(opp_rows(rows), device=device)
                 for sub in range(cfg.steps_per_action // cfg.opposition_every):

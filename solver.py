@@ -333,12 +333,19 @@ def thomas_sweeps(lo, di, up):
     return den, cp
 
 
+def thomas_factors(T: np.ndarray):
+    """(lo, up, deni) of a tridiagonal T: its off-diagonals (lo[0] = up[-1] = 0) and the
+    inverse Thomas pivots, computed in float64."""
+    lo, up = np.r_[0.0, np.diag(T, -1)], np.r_[np.diag(T, 1), 0.0]
+    den, _ = thomas_sweeps(lo, np.diag(T).copy(), up)
+    return lo, up, 1.0 / den
+
+
 def thomas_coefficients(T: np.ndarray):
     """The Thomas sweeps of a tridiagonal T as two linear recurrences: forward
     y_k = a_k y_k-1 + b_k r_k, backward x_k = c_k x_k+1 + y_k. Returns (a, b, c)."""
-    lo, up = np.r_[0.0, np.diag(T, -1)], np.r_[np.diag(T, 1), 0.0]
-    den, cp = thomas_sweeps(lo, np.diag(T).copy(), up)
-    return -lo / den, 1.0 / den, -cp
+    lo, up, deni = thomas_factors(T)
+    return -lo * deni, deni, -up * deni
 
 
 def tri_scan(r, a, b, c, mode: str):
@@ -351,30 +358,15 @@ def tri_scan(r, a, b, c, mode: str):
     return x
 
 
-def tri_sweep(r, m, b, c):
-    """The Thomas solve along z (dim 1) written out plane by plane, y_k = b_k (r_k + m_k y_k-1),
-    x_k = c_k x_k+1 + y_k (m = -lower diagonal, b = 1/pivot, c = -cp): every statement is
-    pointwise over the wall-parallel points, so the compiler can fuse the unrolled loop into
-    one kernel that reads r once and writes x once, a thread per column, where a dense
-    (Nz x Nz) GEMM is compute-bound. m, b, c: (Nz, ...) broadcastable against a plane r[:, k]."""
-    n = r.shape[1]
-    y = [b[0] * r[:, 0]]
-    for k in range(1, n):
-        y.append(b[k] * (r[:, k] + m[k] * y[k - 1]))
-    x = [None] * n
-    x[n - 1] = y[n - 1]
-    for k in range(n - 2, -1, -1):
-        x[k] = c[k] * x[k + 1] + y[k]
-    return torch.stack(x, dim=1)
-
-
-def tri_sweep_lu(r, lo, up, deni):
-    """The Poisson's z-solve per wavenumber pair: Thomas from its pivots alone,
-    y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - up_k deni_k x_k+1 (lo, up: the z-only off-diagonals,
-    (Nz, 1, 1, 1); deni = 1/pivot per wavenumber pair, (Nz, Ny, Nx/2+1, 1), computed once in
-    float64). One spectrum-sized coefficient array instead of two, so the compiled kernel reads
-    r and deni once and writes x once. (Pivots made on the fly in the working precision would
-    need no array at all, but cost float32 runs 1e-5 relative error at the low wavenumbers.)"""
+def tri_sweep(r, lo, up, deni):
+    """The Thomas solve along z (dim 1) written out plane by plane,
+    y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - up_k deni_k x_k+1 (lo, up: the off-diagonals;
+    deni: 1/pivot, from float64; all broadcastable against a plane r[:, k]: (Nz, 1, 1) for
+    the CN operators, per wavenumber pair for the Poisson). Every statement is pointwise over
+    the wall-parallel points, so the compiler fuses the unrolled loop into one kernel that
+    reads r once and writes x once, a thread per column, where a dense (Nz x Nz) GEMM is
+    compute-bound. (The Poisson's pivots are one spectrum-sized array; made on the fly in
+    float32 they would cost 1e-5 relative error at the low wavenumbers.)"""
     n = r.shape[1]
     y = [r[:, 0] * deni[0]]
     for k in range(1, n):
@@ -454,18 +446,14 @@ def _linrec(x, y):
     return x[0] * y[0], x[1] * y[0] + y[1]
 
 
-def zmatmul(M, a, out=None):
+def zmatmul(M, a):
     """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
-    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a buffer
-    (not a) to write into."""
+    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies)."""
     B, n = a.shape[0], a.shape[1]
     a2 = a.reshape(B, n, -1)
-    out = torch.empty_like(a) if out is None else out
     if B == 1:
-        torch.mm(M, a2[0], out=out.view(B, n, -1)[0])
-    else:
-        torch.bmm(M.expand(B, n, n), a2, out=out.view(B, n, -1))
-    return out
+        return torch.mm(M, a2[0]).view_as(a)
+    return torch.bmm(M.expand(B, n, n), a2).view_as(a)
 
 
 class Poisson:
@@ -479,8 +467,8 @@ class Poisson:
     'scan': the same Thomas sweeps written as two linear recurrences (y_k = a_k y_k-1 + b_k)
     and evaluated by a parallel associative scan, which torch.compile turns into one
     memory-bound kernel per sweep on the GPU (eager elsewhere).
-    'sweep': the same loop (tri_sweep_lu) compiled when the solver is: one memory-bound kernel
-    over the wavenumber pairs, a thread per column."""
+    'sweep': the same loop compiled when the solver is: one memory-bound kernel over the
+    wavenumber pairs, a thread per column."""
 
     def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False, options=None):
         cfg = grid.cfg
@@ -532,7 +520,7 @@ class Poisson:
                 self._zsolve = torch.compile(fn, dynamic=False) if pointwise else fn
                 self._zargs = (t(-deni * lo3)[..., None], sb, t(-cp)[..., None])
             else:                                       # 'thomas': the loop, eager; 'sweep': compiled
-                fn = tri_sweep_lu
+                fn = tri_sweep
                 if compiled and method == "sweep":
                     fn = torch.compile(fn, dynamic=False, options=options or None)
                 self._zsolve = fn
@@ -571,16 +559,18 @@ COMPILE_OPTIONS: dict = {}
 SWEEP_OPTIONS: dict = {}        # extra options for the compiled Thomas sweeps only (e.g. launch tuning)
 
 
-def compile_options(cfg=None) -> dict:
-    """inductor options of the compiled passes (COMPILE_OPTIONS); with cfg, those of the
-    compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes, which inductor's default
-    max_fusion_size (64) would cut into many kernels, each boundary a round trip of the sweep's
-    planes through memory; SWEEP_OPTIONS override. (Pointwise autotuning stays on: the
+def compile_options() -> dict:
+    """inductor options of the compiled passes (COMPILE_OPTIONS)."""
+    return dict(COMPILE_OPTIONS)
+
+
+def sweep_options(cfg) -> dict:
+    """inductor options of the compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes,
+    which inductor's default max_fusion_size (64) would cut into many kernels, each boundary a
+    round trip of the sweep's planes through memory; SWEEP_OPTIONS override. (Pointwise autotuning stays on: the
     256-element block it picks, two columns a thread, ran the CN sweep at 20 us a field on the
     H100; the untuned 512-element block, four columns a thread whose forward values spill, cost
     ~96 us, inferred from the step times.)"""
-    if cfg is None:
-        return dict(COMPILE_OPTIONS)
     return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, **SWEEP_OPTIONS}
 
 
@@ -624,11 +614,11 @@ class Channel:
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
         # 'auto': what measured fastest. CN: the Thomas sweep for compiled float32 CUDA runs (H100:
         # 20 us a field against the 50 us SGEMM), the band for compiled CPU runs, dense eager. Poisson:
-        # the eigen basis (the one-array sweep, tri_sweep_lu, is not yet timed on the GPU)
+        # the eigen basis (its Thomas sweep is not yet timed on the GPU)
         compiled_cuda = self.use_compile and on_cuda
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else "eig"
         self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
-                               options=compile_options(cfg))
+                               options=sweep_options(cfg))
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
         # and the wall-velocity profile g_w = c M b for w
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
@@ -664,9 +654,7 @@ class Channel:
                 # not fused into the predictor: its own compiled kernel (one graph serves u, v,
                 # w and the three substeps), so the ~2 Nz-statement sweep is compiled once and
                 # reads a materialised u* plane by plane instead of inlining the predictor's stencil
-                def co(T):
-                    a, b, c = thomas_coefficients(T)
-                    return col(a / b), col(b), col(c)
+                co = lambda T: tuple(col(x) for x in thomas_factors(T))
                 s["sweep"] = (co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw))
             elif self.cn_mode == "scan":
                 smode = "pointwise" if self.use_compile and on_cuda else "generic"
@@ -695,7 +683,7 @@ class Channel:
             comp = functools.partial(torch.compile, dynamic=False, options=compile_options() or None)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
-            self._cnz = torch.compile(tri_sweep, dynamic=False, options=compile_options(cfg))
+            self._cnz = torch.compile(tri_sweep, dynamic=False, options=sweep_options(cfg))
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
@@ -788,7 +776,7 @@ class Channel:
         ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
         gw = None
         if cfg.implicit_z and s["cn"] is None:
-            if "sweep" in s:
+            if self.cn_mode == "sweep":
                 su, sw = s["sweep"]
                 us, vs, ws = self._cnz(us, *su), self._cnz(vs, *su), self._cnz(ws, *sw)
             else:

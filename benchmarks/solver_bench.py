@@ -57,19 +57,14 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "cnscan": (True, True, "eig", "scan"), "allscan": (True, True, "scan", "scan"),
     "bigfuse": (True, True, "eig", "auto"), "autotune": (True, True, "eig", "auto"),
     "sweep": (True, True, "eig", "sweep"), "psweep": (True, True, "sweep", "auto"),
-    "allsweep": (True, True, "sweep", "sweep"), "allsweep+cd": (True, True, "sweep", "sweep"),
-    "sweep+cd": (True, True, "eig", "sweep"), "sweep+at": (True, True, "eig", "sweep"),
-    "allsweep+swcd": (True, True, "sweep", "sweep"),
+    "allsweep": (True, True, "sweep", "sweep"), "sweep+cd": (True, True, "eig", "sweep"),
 }
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512},
-           "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
-           "allsweep+cd": {"coordinate_descent_tuning": True}}
-# options for the compiled Thomas sweeps only (their launch configuration: one thread per column
-# needs a smaller block than inductor's default 512-element one)
-SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True, "triton.autotune_pointwise": True},
-              "allsweep+swcd": {"coordinate_descent_tuning": True, "triton.autotune_pointwise": True},
-              "sweep+at": {"triton.autotune_pointwise": True}}
+           "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True}}
+# options for the compiled Thomas sweeps only (their launch configuration; 'sweep' itself now
+# autotunes, as session 4's 'sweep+at' row did)
+SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True}}
 
 
 def run(preset, dtype, batch, variant, n=60):
