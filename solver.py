@@ -183,24 +183,39 @@ def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
 # ----------------------------------------------------------------------------------
 # Boundary conditions in z: ghost layers for the stencils
 # ----------------------------------------------------------------------------------
+# z-neighbours as a roll along z plus a boundary plane chosen by the plane index: pure
+# pointwise index arithmetic, so inductor fuses every shift into its consumer's kernel. (A
+# torch.cat of two slices of a stored field is lowered as a ConcatKernel: on the CPU always,
+# on the GPU when neither piece is computed. That writes the shifted field to memory and
+# reads it back.)
+def _plane(a):
+    """The z index of each plane, shaped to broadcast against a (B, Nz, Ny, Nx) field."""
+    return torch.arange(a.shape[1], device=a.device).view(1, -1, 1, 1)
+
+
 def _zp_c(a):
     """a[k+1] at centres, Neumann (symmetry) ghost a[n] = a[n-1]."""
-    return torch.cat([a[:, 1:], a[:, -1:]], dim=1)
+    return torch.where(_plane(a) == a.shape[1] - 1, a, torch.roll(a, -1, 1))
 
 
 def _zm_c(a):
     """a[k-1] at centres, no-slip ghost a[-1] = -a[0]."""
-    return torch.cat([-a[:, :1], a[:, :-1]], dim=1)
+    return torch.where(_plane(a) == 0, -a, torch.roll(a, 1, 1))
+
+
+def _zm_0(a):
+    """a[k-1], zero below the first plane (a flux through the wall face that is zero)."""
+    return torch.where(_plane(a) == 0, 0.0, torch.roll(a, 1, 1))
 
 
 def _zm_w(w, ww):
     """w at the face below face k: the wall face carries w_w."""
-    return torch.cat([ww.unsqueeze(1), w[:, :-1]], dim=1)
+    return torch.where(_plane(w) == 0, ww.unsqueeze(1), torch.roll(w, 1, 1))
 
 
 def _zp_w(w):
     """w at the face above face k; above the symmetry face the mirror -w[n-2] (unused)."""
-    return torch.cat([w[:, 1:], -w[:, -2:-1]], dim=1)
+    return torch.where(_plane(w) == w.shape[1] - 1, -torch.roll(w, 1, 1), torch.roll(w, -1, 1))
 
 
 def _xp(a):
@@ -276,7 +291,7 @@ def predictor(u, v, w, p, ru, rv, rw, ruo, rvo, rwo, du, dv, dw, c, f1, f2, f12,
     """u* = u + f1 RHS + f2 RHS_old - f12 grad p + half D_z u, half = f12/2 for Crank-Nicolson
     (CaNS rk.f90); the implicit half follows as a matmul."""
     dxi, dyi, dzci = c["dxi"], c["dyi"], c["dzci"]
-    dpz = torch.cat([p[:, 1:] - p[:, :-1], torch.zeros_like(p[:, :1])], dim=1) * dzci
+    dpz = (_zp_c(p) - p) * dzci                       # zero on the top plane
     us = u + f1 * ru + f2 * ruo - f12 * dxi * (_xp(p) - p)
     vs = v + f1 * rv + f2 * rvo - f12 * dyi * (_yp(p) - p)
     ws = w + f1 * rw + f2 * rwo - f12 * dpz * c["wmask"]
@@ -378,14 +393,20 @@ def tri_sweep(r, lo, up, deni):
     return torch.stack(x, dim=1)
 
 
-def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
+def rk_predictor(u, v, w, p, ww, ru, rv, rw, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
     """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
-    In the first substep (rho = 0) the previous right-hand sides are not read at all.
-    Returns (us, vs, ws, ru, rv, rw, float64 plane sums of u* before the z-solve)."""
-    ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
-    ro = (0.0, 0.0, 0.0) if first else (ruo, rvo, rwo)
-    us, vs, ws = predictor(u, v, w, p, ru, rv, rw, *ro, du, dv, dw, c, f1, f2, f12, half)
+    ru, rv, rw: the previous substep's right-hand sides, overwritten in place with this one's
+    (each point is read before it is written, so the store joins the kernel that reads it, and
+    one set of RHS buffers lives instead of an old and a new set: 12 B/pt in float32). In the
+    first substep (rho = 0) the previous right-hand sides are not read at all.
+    Returns (us, vs, ws, float64 plane sums of u* before the z-solve)."""
+    nru, nrv, nrw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
+    ro = (0.0, 0.0, 0.0) if first else (ru, rv, rw)
+    us, vs, ws = predictor(u, v, w, p, nru, nrv, nrw, *ro, du, dv, dw, c, f1, f2, f12, half)
+    ru.copy_(nru)
+    rv.copy_(nrv)
+    rw.copy_(nrw)
     us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)    # for U_b, float64 accumulation
     if cn is not None and cn[0] == "band":
         _, Cu, Cw, gw = cn
@@ -395,7 +416,7 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
         _, su, sw, gw, mode = cn
         us, vs = tri_scan(us, *su, mode=mode), tri_scan(vs, *su, mode=mode)
         ws = tri_scan(ws, *sw, mode=mode) + gw * ww.unsqueeze(1)
-    return us, vs, ws, ru, rv, rw, us_sum
+    return us, vs, ws, us_sum
 
 
 def divergence(u, v, w, ww, c, scale=1.0, gw=None):
@@ -415,13 +436,13 @@ def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: b
     dxi, dyi, dzci, dzfi = c["dxi"], c["dyi"], c["dzci"], c["dzfi"]
     if gw is not None:
         ws = ws + gw * ww.unsqueeze(1)
-    dphz = torch.cat([phi[:, 1:] - phi[:, :-1], torch.zeros_like(phi[:, :1])], dim=1)
+    dphz = _zp_c(phi) - phi                            # zero on the top plane
     un = us - f12 * dxi * (_xp(phi) - phi) + forcing.view(-1, 1, 1, 1) * gu
     vn = vs - f12 * dyi * (_yp(phi) - phi)
     wn = ws - f12 * dzci * dphz * c["wmask"]
     if implicit:
         flux = dphz * dzci                            # zero flux at the wall and the top
-        lap = dzfi * (flux - torch.cat([torch.zeros_like(flux[:, :1]), flux[:, :-1]], dim=1))
+        lap = dzfi * (flux - _zm_0(flux))
         pn = p + phi - cdiff * lap
     else:
         pn = p + phi
@@ -664,6 +685,9 @@ class Channel:
         shape = (batch, n, cfg.ny, cfg.nx)
         z = lambda: torch.zeros(shape, device=self.device, dtype=dtype)
         self.u, self.v, self.w, self.p = z(), z(), z(), z()
+        # the RK3 right-hand sides, carried between substeps (not between steps: the first
+        # substep does not read them, so they are no part of the state or of a restart)
+        self._r = (z(), z(), z())
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
         self._scal = torch.zeros((batch, len(SCALARS)), device=self.device, dtype=torch.float64)
         self._ub = torch.ones(batch, device=self.device, dtype=torch.float64)   # U_b of the state
@@ -753,9 +777,8 @@ class Channel:
         self.ww.copy_(ww - mean.to(self.dtype).view(-1, 1, 1))
 
     # ---- time stepping ----------------------------------------------------------------
-    def _substep(self, s, r: list):
-        """One RK3 substep, in place; r holds the previous substep's explicit RHS and is
-        replaced by this one's (a list, so the old ones are freed as soon as they are read).
+    def _substep(self, s):
+        """One RK3 substep, in place (the state and the RHS buffers self._r).
         Returns the bulk increment f12*F (float64, (B,)) that counts as pressure gradient."""
         c, cfg = self.c, self.cfg
         # In float32, adding the (nearly uniform) forcing increment to values of one binade
@@ -764,12 +787,8 @@ class Channel:
         # dominate dp/dx per step (the CaNS single-precision issue), so it is not counted.
         defect = self._ub - 1.0                          # U_b measured when this state was made
         u, v, w, p, ww = self.u, self.v, self.w, self.p, self.ww
-        ro = tuple(r) if r else (None, None, None)
-        r.clear()
-        us, vs, ws, ru, rv, rw, us_sum = self._pred(u, v, w, p, ww, *ro, c, s["f1"], s["f2"], s["f12"], s["half"],
-                                                    s["cn"], not cfg.implicit_z, s["first"])
-        del ro
-        r.extend((ru, rv, rw))
+        us, vs, ws, us_sum = self._pred(u, v, w, p, ww, *self._r, c, s["f1"], s["f2"], s["f12"], s["half"],
+                                        s["cn"], not cfg.implicit_z, s["first"])
         # U_b after the implicit solve, from the plane means before it (M acts in z only):
         # float64 and free of the solve's float32 rounding (elementwise products and sums:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
@@ -778,7 +797,10 @@ class Channel:
         if cfg.implicit_z and s["cn"] is None:
             if self.cn_mode == "sweep":
                 su, sw = s["sweep"]
-                us, vs, ws = self._cnz(us, *su), self._cnz(vs, *su), self._cnz(ws, *sw)
+                # one at a time, so each input is freed before the next output is allocated
+                us = self._cnz(us, *su)
+                vs = self._cnz(vs, *su)
+                ws = self._cnz(ws, *sw)
             else:
                 us = zmatmul(s["Mu"], us)
                 vs = zmatmul(s["Mu"], vs)
@@ -796,10 +818,8 @@ class Channel:
 
     def _step_impl(self):
         force = 0.0
-        r = []
         for s in self.rk:
-            force = force + self._substep(s, r)
-        del r
+            force = force + self._substep(s)
         self._speed.copy_(self._speedf(self.u, self.v, self.w, self.c))   # CFL of the new state
         self._update_scalars(-force / self.cfg.dt)
 
@@ -895,7 +915,7 @@ class Channel:
         dot = lambda a, b, cc: (m(self.u * a) + m(self.v * b)) @ self.dzf64 + m(self.w * cc) @ dzc
         adv = dot(ra, rva, rwa) / self.cfg.lz
         diff = dot(ru - ra + du, rv - rva + dv, rw - rwa + dw) / self.cfg.lz
-        dpz = torch.cat([self.p[:, 1:] - self.p[:, :-1], torch.zeros_like(self.p[:, :1])], dim=1) * c["dzci"]
+        dpz = (_zp_c(self.p) - self.p) * c["dzci"]
         gp = dot(c["dxi"] * (_xp(self.p) - self.p), c["dyi"] * (_yp(self.p) - self.p), dpz * c["wmask"])
         return dict(advection=adv, pressure=-gp / self.cfg.lz, dissipation=-diff,
                     pumping=-self._scal[:, 0] * self.bulk_velocity())

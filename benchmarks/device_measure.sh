@@ -2,6 +2,7 @@
 # One device call of GPU measurements, every stage time-boxed and switchable (1 = run):
 #   BENCH   solver rows of benchmarks/solver_bench.py --plan "$PLAN" (CHECK=0 skips its eager check;
 #           ISO=1 runs each row in its own process, killed after ROW_S s)
+#   CODE    pack inductor's generated code (the compiled graphs and their kernels) as inductor_code.tgz
 #   PROFILE kernel profile of the paper grid, fp32, B=1 (env POISSON, CN: the z-solves; PROFILE_S)
 #   ES      a paper field tiled from the mfu field, then one short ES generation (time per actuation)
 #   EVAL    the four-case evaluation on the paper domain over short windows (timing)
@@ -22,6 +23,9 @@ NOCHECK=$([ "${CHECK:-1}" = 1 ] || echo --no-check)
 ISOLATE=$([ "${ISO:-0}" = 1 ] && echo "--isolate --row-timeout ${ROW_S:-240}")
 if [ "${BENCH:-1}" = 1 ]; then
   timeout ${BENCH_S:-150} python benchmarks/solver_bench.py $NOCHECK $ISOLATE --plan "$PLAN" --out $R > $R/bench.log 2>&1; el "bench rc=$?"
+fi
+if [ "${CODE:-0}" = 1 ]; then
+  find /tmp/torchinductor_* -name '*.py' -size -2M 2>/dev/null | tar czf $R/inductor_code.tgz -T - 2>/dev/null; el "code packed"
 fi
 if [ "${PROFILE:-1}" = 1 ]; then
   timeout ${PROFILE_S:-40} python benchmarks/solver_bench.py --profile > $R/profile.txt 2>&1; el "profile rc=$?"
