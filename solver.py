@@ -373,7 +373,7 @@ def tri_scan(r, a, b, c, mode: str):
     return x
 
 
-def tri_sweep(r, lo, up, deni):
+def tri_sweep(r, lo, up, deni, scale=None):
     """The Thomas solve along z (dim 1) written out plane by plane,
     y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - up_k deni_k x_k+1 (lo, up: the off-diagonals;
     deni: 1/pivot, from float64; all broadcastable against a plane r[:, k]: (Nz, 1, 1) for
@@ -381,11 +381,15 @@ def tri_sweep(r, lo, up, deni):
     the wall-parallel points, so the compiler fuses the unrolled loop into one kernel that
     reads r once and writes x once, a thread per column, where a dense (Nz x Nz) GEMM is
     compute-bound. (The Poisson's pivots are one spectrum-sized array; made on the fly in
-    float32 they would cost 1e-5 relative error at the low wavenumbers.)"""
+    float32 they would cost 1e-5 relative error at the low wavenumbers.) scale: returns
+    scale * x, applied in the back-substitution (a free multiply in registers; the Poisson
+    folds the inverse FFT's 1/N into it instead of a pass of its own)."""
     n = r.shape[1]
     y = [r[:, 0] * deni[0]]
     for k in range(1, n):
         y.append((r[:, k] - lo[k] * y[k - 1]) * deni[k])
+    if scale is not None:
+        y = [yk * scale for yk in y]
     x = [None] * n
     x[n - 1] = y[n - 1]
     for k in range(n - 2, -1, -1):
@@ -535,13 +539,14 @@ class Poisson:
             # coefficients per wavenumber pair, (..., 1) so they broadcast over the real/imaginary
             # pair of the spectrum's real view; one z-solve function for the three methods
             sb = t(deni)[..., None]
+            scale = 1.0 / (cfg.nx * cfg.ny)             # the inverse FFT's 1/N, folded into the z-solve
             if method == "scan":
                 pointwise = compiled and torch.device(device).type == "cuda"
                 fn = functools.partial(tri_scan, mode="pointwise" if pointwise else "generic")
                 self._zsolve = torch.compile(fn, dynamic=False) if pointwise else fn
-                self._zargs = (t(-deni * lo3)[..., None], sb, t(-cp)[..., None])
+                self._zargs = (t(-deni * lo3)[..., None], t(deni * scale)[..., None], t(-cp)[..., None])
             else:                                       # 'thomas': the loop, eager; 'sweep': compiled
-                fn = tri_sweep
+                fn = functools.partial(tri_sweep, scale=scale)
                 if compiled and method == "sweep":
                     fn = torch.compile(fn, dynamic=False, options=options or None)
                 self._zsolve = fn
@@ -568,7 +573,9 @@ class Poisson:
         p00 = ph[:, :, 0, 0, :]
         p00 -= (p00 * self.wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
         out = f if overwrite else torch.empty_like(f)
-        return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx), out=out)
+        # unscaled (norm="forward"): the 1/N is in the z-solve, where cuFFT's backward norm would
+        # cost a multiply pass over the field
+        return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx), norm="forward", out=out)
 
 
 # ----------------------------------------------------------------------------------
