@@ -58,13 +58,22 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "bigfuse": (True, True, "eig", "auto"), "autotune": (True, True, "eig", "auto"),
     "sweep": (True, True, "eig", "sweep"), "psweep": (True, True, "sweep", "auto"),
     "allsweep": (True, True, "sweep", "sweep"), "sweep+cd": (True, True, "eig", "sweep"),
+    "inline": (True, True, "sweep", "sweep"),          # allsweep, intermediates recomputed, not stored
 }
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512},
-           "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True}}
+           "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
+           # inductor stores a pointwise node read by several stencil taps (realize_*); with
+           # the thresholds out of reach everything is recomputed in its consumer's kernel
+           "inline": {"realize_reads_threshold": 1000, "realize_opcount_threshold": 100000,
+                      "realize_acc_reads_threshold": 1000}}
 # options for the compiled Thomas sweeps only (their launch configuration; 'sweep' itself now
 # autotunes, as session 4's 'sweep+at' row did)
-SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True}}
+SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True},
+              # the sweeps keep inductor's defaults: each y_k has two users, and recomputing
+              # both would grow the unrolled recurrence exponentially
+              "inline": {"realize_reads_threshold": 4, "realize_opcount_threshold": 30,
+                         "realize_acc_reads_threshold": 8}}
 
 
 def run(preset, dtype, batch, variant, n=60):
