@@ -183,11 +183,14 @@ def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
 # ----------------------------------------------------------------------------------
 # Boundary conditions in z: ghost layers for the stencils
 # ----------------------------------------------------------------------------------
-# z-neighbours as a roll along z plus a boundary plane chosen by the plane index: pure
-# pointwise index arithmetic, so inductor fuses every shift into its consumer's kernel. (A
-# torch.cat of two slices of a stored field is lowered as a ConcatKernel: on the CPU always,
-# on the GPU when neither piece is computed. That writes the shifted field to memory and
-# reads it back.)
+# z-neighbours. Compiled: a roll along z plus a boundary plane chosen by the plane index, pure
+# index arithmetic that inductor fuses into the consumer's kernel (a torch.cat of two slices
+# of a stored field is lowered as a ConcatKernel, on the CPU always and on the GPU when neither
+# piece is computed: the shifted field is written to memory and read back; compiled CPU mfu
+# 51 -> 36 ms/step fp64). Eager: the torch.cat, one pass where roll + where take three.
+_compiling = torch.compiler.is_compiling
+
+
 def _plane(a):
     """The z index of each plane, shaped to broadcast against a (B, Nz, Ny, Nx) field."""
     return torch.arange(a.shape[1], device=a.device).view(1, -1, 1, 1)
@@ -195,27 +198,37 @@ def _plane(a):
 
 def _zp_c(a):
     """a[k+1] at centres, Neumann (symmetry) ghost a[n] = a[n-1]."""
-    return torch.where(_plane(a) == a.shape[1] - 1, a, torch.roll(a, -1, 1))
+    if _compiling():
+        return torch.where(_plane(a) == a.shape[1] - 1, a, torch.roll(a, -1, 1))
+    return torch.cat([a[:, 1:], a[:, -1:]], dim=1)
 
 
 def _zm_c(a):
     """a[k-1] at centres, no-slip ghost a[-1] = -a[0]."""
-    return torch.where(_plane(a) == 0, -a, torch.roll(a, 1, 1))
+    if _compiling():
+        return torch.where(_plane(a) == 0, -a, torch.roll(a, 1, 1))
+    return torch.cat([-a[:, :1], a[:, :-1]], dim=1)
 
 
 def _zm_0(a):
     """a[k-1], zero below the first plane (a flux through the wall face that is zero)."""
-    return torch.where(_plane(a) == 0, 0.0, torch.roll(a, 1, 1))
+    if _compiling():
+        return torch.where(_plane(a) == 0, 0.0, torch.roll(a, 1, 1))
+    return torch.cat([torch.zeros_like(a[:, :1]), a[:, :-1]], dim=1)
 
 
 def _zm_w(w, ww):
     """w at the face below face k: the wall face carries w_w."""
-    return torch.where(_plane(w) == 0, ww.unsqueeze(1), torch.roll(w, 1, 1))
+    if _compiling():
+        return torch.where(_plane(w) == 0, ww.unsqueeze(1), torch.roll(w, 1, 1))
+    return torch.cat([ww.unsqueeze(1), w[:, :-1]], dim=1)
 
 
 def _zp_w(w):
     """w at the face above face k; above the symmetry face the mirror -w[n-2] (unused)."""
-    return torch.where(_plane(w) == w.shape[1] - 1, -torch.roll(w, 1, 1), torch.roll(w, -1, 1))
+    if _compiling():
+        return torch.where(_plane(w) == w.shape[1] - 1, -torch.roll(w, 1, 1), torch.roll(w, -1, 1))
+    return torch.cat([w[:, 1:], -w[:, -2:-1]], dim=1)
 
 
 def _xp(a):
