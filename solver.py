@@ -410,21 +410,24 @@ def tri_sweep(r, lo, up, deni, scale=None):
     return torch.stack(x, dim=1)
 
 
-def rk_predictor(u, v, w, p, ww, ru, rv, rw, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool):
+def rk_predictor(u, v, w, p, ww, ru, rv, rw, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool,
+                 plane_sum: bool = True):
     """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
     ru, rv, rw: the previous substep's right-hand sides, overwritten in place with this one's
     (each point is read before it is written, so the store joins the kernel that reads it, and
     one set of RHS buffers lives instead of an old and a new set: 12 B/pt in float32). In the
     first substep (rho = 0) the previous right-hand sides are not read at all.
-    Returns (us, vs, ws, float64 plane sums of u* before the z-solve)."""
+    Returns (us, vs, ws, float64 plane sums of u* before the z-solve, or None when plane_sum
+    is False: the caller then sums u* in a pass of its own)."""
     nru, nrv, nrw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
     ro = (0.0, 0.0, 0.0) if first else (ru, rv, rw)
     us, vs, ws = predictor(u, v, w, p, nru, nrv, nrw, *ro, du, dv, dw, c, f1, f2, f12, half)
     ru.copy_(nru)
     rv.copy_(nrv)
     rw.copy_(nrw)
-    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)    # for U_b, float64 accumulation
+    # for U_b, float64 accumulation
+    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64) if plane_sum else None
     if cn is not None and cn[0] == "band":
         _, Cu, Cw, gw = cn
         us, vs = apply_band(Cu, us), apply_band(Cu, vs)
@@ -598,6 +601,11 @@ class Poisson:
 # e.g. a larger max_fusion_size so the predictor becomes one kernel; empty = defaults)
 COMPILE_OPTIONS: dict = {}
 SWEEP_OPTIONS: dict = {}        # extra options for the compiled Thomas sweeps only (e.g. launch tuning)
+# the predictor's float64 plane sums of u*: inside its kernel (True), or a pass of their own that
+# reads u* once more (False), which leaves the predictor a pointwise kernel, free of a reduction's
+# launch shape (benchmarks/solver_bench.py's 'psum' variants; untimed). The band and scan CN
+# solve inside the predictor, so they always sum there.
+FUSED_PLANE_SUM: bool = True
 
 
 def compile_options() -> dict:
@@ -808,7 +816,10 @@ class Channel:
         defect = self._ub - 1.0                          # U_b measured when this state was made
         u, v, w, p, ww = self.u, self.v, self.w, self.p, self.ww
         us, vs, ws, us_sum = self._pred(u, v, w, p, ww, *self._r, c, s["f1"], s["f2"], s["f12"], s["half"],
-                                        s["cn"], not cfg.implicit_z, s["first"])
+                                        s["cn"], not cfg.implicit_z, s["first"],
+                                        FUSED_PLANE_SUM or s["cn"] is not None)
+        if us_sum is None:                               # u* before the z-solve: the sweep/GEMM follow
+            us_sum = self._psum(us)
         # U_b after the implicit solve, from the plane means before it (M acts in z only):
         # float64 and free of the solve's float32 rounding (elementwise products and sums:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)

@@ -2,6 +2,8 @@
 # One device call of GPU measurements, every stage time-boxed and switchable (1 = run):
 #   BENCH   solver rows of benchmarks/solver_bench.py --plan "$PLAN" (CHECK=0 skips its eager check;
 #           ISO=1 runs each row in its own process, killed after ROW_S s)
+#   BASE    (when runs/base exists: an older tree, made with benchmarks/make_base.sh COMMIT and
+#           carried) its rows BASE_PLAN first, the same-machine baseline for the new rows
 #   CODE    pack inductor's generated code (the compiled graphs and their kernels) as inductor_code.tgz
 #   PROFILE kernel profile of the paper grid, fp32, B=1 (env POISSON, CN: the z-solves; PROFILE_S)
 #   ES      a paper field tiled from the mfu field, then one short ES generation (time per actuation)
@@ -21,6 +23,10 @@ T0=$(date +%s); el() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
 PLAN=${PLAN:-paper:float32:1:compile+graph,paper:float64:1:compile+graph,paper:float32:24:compile+graph}
 NOCHECK=$([ "${CHECK:-1}" = 1 ] || echo --no-check)
 ISOLATE=$([ "${ISO:-0}" = 1 ] && echo "--isolate --row-timeout ${ROW_S:-240}")
+if [ -d runs/base ]; then
+  (cd runs/base && timeout ${BASE_S:-110} python benchmarks/solver_bench.py --no-check --isolate --row-timeout ${ROW_S:-240} \
+     --plan "${BASE_PLAN:-paper:float32:1:compile+graph}" --out $R/base > $R/base.log 2>&1); el "base rc=$?"
+fi
 if [ "${BENCH:-1}" = 1 ]; then
   timeout ${BENCH_S:-150} python benchmarks/solver_bench.py $NOCHECK $ISOLATE --plan "$PLAN" --out $R > $R/bench.log 2>&1; el "bench rc=$?"
 fi
@@ -66,7 +72,8 @@ if [ "${MARL:-0}" = 1 ]; then
   cp runs/marl_tp/summary.json $R/marl_summary.json 2>/dev/null
 fi
 tar czf $OUT/results.tgz -C $R .
-for f in bench.log es_timing.log eval_timing.log eval_opp.log marl.log; do [ -f $R/$f ] && { echo "== $f"; grep -v "^[{|]" $R/$f | tail -4; }; done
+for f in base.log bench.log es_timing.log eval_timing.log eval_opp.log marl.log; do [ -f $R/$f ] && { echo "== $f"; grep -v "^[{|]" $R/$f | tail -4; }; done
+[ -f $R/base.log ] && grep "^{" $R/base.log | cut -c1-300
 [ -f $R/bench.log ] && grep "^|" $R/bench.log
 [ -f $R/profile.txt ] && grep -A16 "Name" $R/profile.txt | cut -c1-75,150-230
 true

@@ -59,6 +59,8 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "sweep": (True, True, "eig", "sweep"), "psweep": (True, True, "sweep", "auto"),
     "allsweep": (True, True, "sweep", "sweep"), "sweep+cd": (True, True, "eig", "sweep"),
     "inline": (True, True, "sweep", "sweep"),          # allsweep, intermediates recomputed, not stored
+    "psum": (True, True, "eig", "sweep"),              # the default, u*'s plane sums in their own pass
+    "allsweep+psum": (True, True, "sweep", "sweep"),
 }
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512},
@@ -82,6 +84,7 @@ def run(preset, dtype, batch, variant, n=60):
     S.COMPILE_OPTIONS.update(OPTIONS.get(variant, {}))
     S.SWEEP_OPTIONS.clear()
     S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(variant, {}))
+    S.FUSED_PLANE_SUM = "psum" not in variant
     cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn)
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()

@@ -411,6 +411,24 @@ def test_compiled_path_equals_eager(cn, poisson):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
 
+def test_plane_sum_in_its_own_pass_is_the_same_flow(monkeypatch):
+    """U_b's float64 plane sums of u* taken inside the predictor or in a pass of their own
+    (solver.FUSED_PLANE_SUM, a GPU launch-shape choice) are the same sums: the flow and dp/dx
+    agree bitwise (eager), and to round-off through the compiled passes."""
+    cfg = small(nz=16, dt=0.0085, cn_solve="sweep")     # the CN after the predictor, as on CUDA
+    for comp in (False, True):
+        out = []
+        for fused in (True, False):
+            monkeypatch.setattr(S, "FUSED_PLANE_SUM", fused)
+            f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=4)
+            f.set_wall_velocity(random_wall(cfg, batch=2))
+            f.advance(3)
+            out.append((f.u.clone(), f.pop_log()["dpdx"]))
+        for a, b in zip(*out):
+            err = float((a - b).abs().max())
+            assert err == 0.0 if not comp else err < 1e-12 * max(1.0, float(b.abs().max())), err
+
+
 def test_time_integration_converges_at_second_order_or_better():
     """RK3 + Crank-Nicolson with a projection per substep, nonlinear flow with transpiration:
     the error at a fixed time against a 16x finer step falls at least 4x per halving
