@@ -410,22 +410,25 @@ def tri_sweep(r, lo, up, deni, scale=None):
     return torch.stack(x, dim=1)
 
 
-def rk_predictor(u, v, w, p, ww, ru, rv, rw, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool,
-                 plane_sum: bool = True):
+def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool,
+                 plane_sum: bool = True, in_place: bool = False):
     """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
-    ru, rv, rw: the previous substep's right-hand sides, overwritten in place with this one's
-    (each point is read before it is written, so the store joins the kernel that reads it, and
-    one set of RHS buffers lives instead of an old and a new set: 12 B/pt in float32). In the
-    first substep (rho = 0) the previous right-hand sides are not read at all.
-    Returns (us, vs, ws, float64 plane sums of u* before the z-solve, or None when plane_sum
-    is False: the caller then sums u* in a pass of its own)."""
-    nru, nrv, nrw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
-    ro = (0.0, 0.0, 0.0) if first else (ru, rv, rw)
-    us, vs, ws = predictor(u, v, w, p, nru, nrv, nrw, *ro, du, dv, dw, c, f1, f2, f12, half)
-    ru.copy_(nru)
-    rv.copy_(nrv)
-    rw.copy_(nrw)
+    ruo, rvo, rwo: the previous substep's right-hand sides (not read in the first substep,
+    rho = 0). in_place: overwrite them with this substep's (one set of RHS buffers lives
+    instead of an old and a new set, 12 B/pt in float32; on the H100 in session 2 inductor
+    spent an extra 78 us kernel a substep on it, hence off by default: RHS_IN_PLACE).
+    Returns (us, vs, ws, float64 plane sums of u* before the z-solve or None when plane_sum is
+    False (the caller then sums u* in a pass of its own), the new RHS or None when in place)."""
+    ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
+    ro = (0.0, 0.0, 0.0) if first else (ruo, rvo, rwo)
+    us, vs, ws = predictor(u, v, w, p, ru, rv, rw, *ro, du, dv, dw, c, f1, f2, f12, half)
+    rhs = (ru, rv, rw)
+    if in_place:
+        ruo.copy_(ru)
+        rvo.copy_(rv)
+        rwo.copy_(rw)
+        rhs = None
     # for U_b, float64 accumulation
     us_sum = us.sum(dim=(-2, -1), dtype=torch.float64) if plane_sum else None
     if cn is not None and cn[0] == "band":
@@ -436,7 +439,7 @@ def rk_predictor(u, v, w, p, ww, ru, rv, rw, c, f1, f2, f12, half, cn, explicit_
         _, su, sw, gw, mode = cn
         us, vs = tri_scan(us, *su, mode=mode), tri_scan(vs, *su, mode=mode)
         ws = tri_scan(ws, *sw, mode=mode) + gw * ww.unsqueeze(1)
-    return us, vs, ws, us_sum
+    return us, vs, ws, us_sum, rhs
 
 
 def divergence(u, v, w, ww, c, scale=1.0, gw=None):
@@ -606,6 +609,9 @@ SWEEP_OPTIONS: dict = {}        # extra options for the compiled Thomas sweeps o
 # launch shape (benchmarks/solver_bench.py's 'psum' variants; untimed). The band and scan CN
 # solve inside the predictor, so they always sum there.
 FUSED_PLANE_SUM: bool = True
+# the new right-hand sides written over the previous ones (rk_predictor's in_place): fewer live
+# bytes, an extra kernel on the H100 in session 2 (re-measure with the 'inplace' bench variants)
+RHS_IN_PLACE: bool = False
 
 
 def compile_options() -> dict:
@@ -714,7 +720,8 @@ class Channel:
         z = lambda: torch.zeros(shape, device=self.device, dtype=dtype)
         self.u, self.v, self.w, self.p = z(), z(), z(), z()
         # the RK3 right-hand sides, carried between substeps (not between steps: the first
-        # substep does not read them, so they are no part of the state or of a restart)
+        # substep does not read them, so they are no part of the state or of a restart);
+        # replaced each substep, or overwritten when RHS_IN_PLACE
         self._r = (z(), z(), z())
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
         self._scal = torch.zeros((batch, len(SCALARS)), device=self.device, dtype=torch.float64)
@@ -806,7 +813,7 @@ class Channel:
 
     # ---- time stepping ----------------------------------------------------------------
     def _substep(self, s):
-        """One RK3 substep, in place (the state and the RHS buffers self._r).
+        """One RK3 substep, in place in the state; self._r: the RHS carried to the next substep.
         Returns the bulk increment f12*F (float64, (B,)) that counts as pressure gradient."""
         c, cfg = self.c, self.cfg
         # In float32, adding the (nearly uniform) forcing increment to values of one binade
@@ -815,9 +822,11 @@ class Channel:
         # dominate dp/dx per step (the CaNS single-precision issue), so it is not counted.
         defect = self._ub - 1.0                          # U_b measured when this state was made
         u, v, w, p, ww = self.u, self.v, self.w, self.p, self.ww
-        us, vs, ws, us_sum = self._pred(u, v, w, p, ww, *self._r, c, s["f1"], s["f2"], s["f12"], s["half"],
-                                        s["cn"], not cfg.implicit_z, s["first"],
-                                        FUSED_PLANE_SUM or s["cn"] is not None)
+        us, vs, ws, us_sum, rhs = self._pred(u, v, w, p, ww, *self._r, c, s["f1"], s["f2"], s["f12"], s["half"],
+                                             s["cn"], not cfg.implicit_z, s["first"],
+                                             FUSED_PLANE_SUM or s["cn"] is not None, RHS_IN_PLACE)
+        if rhs is not None:
+            self._r = rhs                                # the previous set is freed here
         if us_sum is None:                               # u* before the z-solve: the sweep/GEMM follow
             us_sum = self._psum(us)
         # U_b after the implicit solve, from the plane means before it (M acts in z only):

@@ -61,6 +61,8 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "inline": (True, True, "sweep", "sweep"),          # allsweep, intermediates recomputed, not stored
     "psum": (True, True, "eig", "sweep"),              # the default, u*'s plane sums in their own pass
     "allsweep+psum": (True, True, "sweep", "sweep"),
+    "inplace": (True, True, "eig", "sweep"),           # the default, RHS written over the previous
+    "allsweep+inplace": (True, True, "sweep", "sweep"),
 }
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512},
@@ -85,6 +87,7 @@ def run(preset, dtype, batch, variant, n=60):
     S.SWEEP_OPTIONS.clear()
     S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(variant, {}))
     S.FUSED_PLANE_SUM = "psum" not in variant
+    S.RHS_IN_PLACE = "inplace" in variant
     cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn)
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()

@@ -411,15 +411,17 @@ def test_compiled_path_equals_eager(cn, poisson):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
 
-def test_plane_sum_in_its_own_pass_is_the_same_flow(monkeypatch):
-    """U_b's float64 plane sums of u* taken inside the predictor or in a pass of their own
-    (solver.FUSED_PLANE_SUM, a GPU launch-shape choice) are the same sums: the flow and dp/dx
-    agree bitwise (eager), and to round-off through the compiled passes."""
-    cfg = small(nz=16, dt=0.0085, cn_solve="sweep")     # the CN after the predictor, as on CUDA
+@pytest.mark.parametrize("switch", ["FUSED_PLANE_SUM", "RHS_IN_PLACE"])
+def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch):
+    """The GPU kernel-layout switches compute the same flow: U_b's float64 plane sums of u*
+    taken inside the predictor or in a pass of their own (FUSED_PLANE_SUM), the new RHS
+    returned or written over the previous (RHS_IN_PLACE). Bitwise in eager code, to round-off
+    through the compiled passes (the CN sweep after the predictor, as on CUDA)."""
+    cfg = small(nz=16, dt=0.0085, cn_solve="sweep")
     for comp in (False, True):
         out = []
-        for fused in (True, False):
-            monkeypatch.setattr(S, "FUSED_PLANE_SUM", fused)
+        for on in (True, False):
+            monkeypatch.setattr(S, switch, on)
             f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=4)
             f.set_wall_velocity(random_wall(cfg, batch=2))
             f.advance(3)
