@@ -187,7 +187,7 @@ def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
 # index arithmetic that inductor fuses into the consumer's kernel (a torch.cat of two slices
 # of a stored field is lowered as a ConcatKernel, on the CPU always and on the GPU when neither
 # piece is computed: the shifted field is written to memory and read back; compiled CPU mfu
-# 51 -> 36 ms/step fp64). Eager: the torch.cat, one pass where roll + where take three.
+# 51 -> 38 ms/step fp64). Eager: the torch.cat, one pass where roll + where take three.
 _compiling = torch.compiler.is_compiling
 
 
