@@ -184,10 +184,11 @@ def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
 # Boundary conditions in z: ghost layers for the stencils
 # ----------------------------------------------------------------------------------
 # z-neighbours. Compiled: a roll along z plus a boundary plane chosen by the plane index, pure
-# index arithmetic that inductor fuses into the consumer's kernel (a torch.cat of two slices
-# of a stored field is lowered as a ConcatKernel, on the CPU always and on the GPU when neither
-# piece is computed: the shifted field is written to memory and read back; compiled CPU mfu
-# 51 -> 38 ms/step fp64). Eager: the torch.cat, one pass where roll + where take three.
+# index arithmetic that inductor fuses into the consumer's kernel. Inductor lowers a torch.cat
+# as a ConcatKernel (the shifted field written to memory and read back) on the CPU always, and
+# on the GPU unless its inputs and users qualify for its pointwise cat (compiled CPU mfu
+# 51 -> 38 ms/step fp64; the GPU is untimed). Eager: the torch.cat, one pass where roll +
+# where take three.
 _compiling = torch.compiler.is_compiling
 
 
