@@ -670,9 +670,11 @@ class Channel:
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
         # 'auto': what measured fastest. CN: the Thomas sweep for compiled float32 CUDA runs (H100:
         # 20 us a field against the 50 us SGEMM), the band for compiled CPU runs, dense eager. Poisson:
-        # the eigen basis (its Thomas sweep is not yet timed on the GPU)
+        # the compiled Thomas sweep on the CPU (2 threads, mfu, band CN, interleaved runs: 31-33 vs
+        # 33-38 ms/step fp64, equal in fp32), the eigen basis elsewhere (the sweep is untimed on the GPU)
         compiled_cuda = self.use_compile and on_cuda
-        self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else "eig"
+        self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
+            ("sweep" if self.use_compile and not on_cuda else "eig")
         self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
                                options=sweep_options(cfg))
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,

@@ -406,7 +406,7 @@ def test_compiled_path_equals_eager(cn, poisson):
         f.set_wall_velocity(random_wall(cfg, batch=2))
         f.advance(3)
         out.append((f.u.clone(), f.p.clone(), f.pop_log()["dpdx"]))
-    assert f.cn_mode == ("band" if cn == "auto" else "sweep")
+    assert f.cn_mode == ("band" if cn == "auto" else "sweep") and f.poisson_mode == "sweep"
     for a, b in zip(*out):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
