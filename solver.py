@@ -80,7 +80,8 @@ class Config:
     poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
                                 # (loop over z), 'sweep' (that loop unrolled, fused by the compiler)
                                 # or 'scan' (Thomas as associative scans; compiled on CUDA);
-                                # 'auto' = eig (the fastest measured; the sweep is untimed on the GPU)
+                                # 'auto' = sweep when compiled on the CPU, else eig (the fastest measured;
+                                # the sweep is untimed on the GPU)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
                                 # (matmul), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
                                 # loop unrolled, fused by the compiler); 'auto' = sweep for
@@ -1277,7 +1278,7 @@ def _parse(argv=None) -> RunArgs:
         "nz": "override the preset's wall-normal cell count (0 keeps it)",
         "gr": "override the preset's wall-normal stretching (-1 keeps it)",
         "explicit_z": "treat wall-normal diffusion explicitly (default: Crank-Nicolson)",
-        "poisson": "z-direction Poisson solve: auto (= eig), eig (dense eigen-basis), "
+        "poisson": "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig (dense eigen-basis), "
                    "sweep (Thomas, compiled with the solver) or thomas (eager loop)",
         "compile": "torch.compile the stencils on the CPU as well (always on with CUDA); pays off after a few "
                    "hundred steps",
