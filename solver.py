@@ -403,12 +403,11 @@ def tri_sweep(r, lo, up, deni, scale=None):
     y = [r[:, 0] * deni[0]]
     for k in range(1, n):
         y.append((r[:, k] - lo[k] * y[k - 1]) * deni[k])
-    if scale is not None:
-        y = [yk * scale for yk in y]
+    sc = (lambda a: a) if scale is None else (lambda a: a * scale)
     x = [None] * n
-    x[n - 1] = y[n - 1]
+    x[n - 1] = sc(y[n - 1])
     for k in range(n - 2, -1, -1):
-        x[k] = y[k] - up[k] * deni[k] * x[k + 1]
+        x[k] = sc(y[k]) - up[k] * deni[k] * x[k + 1]
     return torch.stack(x, dim=1)
 
 
@@ -724,9 +723,11 @@ class Channel:
         z = lambda: torch.zeros(shape, device=self.device, dtype=dtype)
         self.u, self.v, self.w, self.p = z(), z(), z(), z()
         # the RK3 right-hand sides, carried between substeps (not between steps: the first
-        # substep does not read them, so they are no part of the state or of a restart);
-        # replaced each substep, or overwritten when RHS_IN_PLACE
-        self._r = (z(), z(), z())
+        # substep does not read them, so they are no part of the state or of a restart):
+        # replaced each substep, or buffers overwritten when RHS_IN_PLACE (the module switches
+        # are read here, once)
+        self.rhs_in_place, self.fused_plane_sum = RHS_IN_PLACE, FUSED_PLANE_SUM
+        self._r = (z(), z(), z()) if self.rhs_in_place else (None, None, None)
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
         self._scal = torch.zeros((batch, len(SCALARS)), device=self.device, dtype=torch.float64)
         self._ub = torch.ones(batch, device=self.device, dtype=torch.float64)   # U_b of the state
@@ -828,7 +829,7 @@ class Channel:
         u, v, w, p, ww = self.u, self.v, self.w, self.p, self.ww
         us, vs, ws, us_sum, rhs = self._pred(u, v, w, p, ww, *self._r, c, s["f1"], s["f2"], s["f12"], s["half"],
                                              s["cn"], not cfg.implicit_z, s["first"],
-                                             FUSED_PLANE_SUM or s["cn"] is not None, RHS_IN_PLACE)
+                                             self.fused_plane_sum or s["cn"] is not None, self.rhs_in_place)
         if rhs is not None:
             self._r = rhs                                # the previous set is freed here
         if us_sum is None:                               # u* before the z-solve: the sweep/GEMM follow

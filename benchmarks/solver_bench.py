@@ -80,14 +80,20 @@ SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True},
                          "realize_acc_reads_threshold": 8}}
 
 
+# the solver's kernel-layout switches (module constants, read at construction) per variant
+SWITCH_DEFAULTS = {"FUSED_PLANE_SUM": S.FUSED_PLANE_SUM, "RHS_IN_PLACE": S.RHS_IN_PLACE}
+SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_SUM": False},
+            "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True}}
+
+
 def run(preset, dtype, batch, variant, n=60):
     compile_, graph, poisson, cn = VARIANTS[variant]
     S.COMPILE_OPTIONS.clear()
     S.COMPILE_OPTIONS.update(OPTIONS.get(variant, {}))
     S.SWEEP_OPTIONS.clear()
     S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(variant, {}))
-    S.FUSED_PLANE_SUM = "psum" not in variant
-    S.RHS_IN_PLACE = "inplace" in variant
+    for name, default in SWITCH_DEFAULTS.items():
+        setattr(S, name, SWITCHES.get(variant, {}).get(name, default))
     cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn)
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()
