@@ -80,12 +80,12 @@ class Config:
     poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
                                 # (loop over z), 'sweep' (that loop unrolled, fused by the compiler)
                                 # or 'scan' (Thomas as associative scans; compiled on CUDA);
-                                # 'auto' = sweep when compiled on the CPU, else eig (the fastest measured;
-                                # the sweep is untimed on the GPU)
+                                # 'auto' = sweep when compiled on the CPU, else eig (the fastest measured:
+                                # on the H100 the sweep costs 1.2 ms/step more, paper fp32)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
                                 # (matmul), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
-                                # loop unrolled, fused by the compiler); 'auto' = sweep for
-                                # compiled float32 CUDA runs, band for compiled CPU runs, else dense
+                                # loop unrolled, fused by the compiler); 'auto' = band for
+                                # compiled CPU runs, else dense (on the H100 the fastest measured)
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
@@ -399,16 +399,49 @@ def tri_sweep(r, lo, up, deni, scale=None):
     float32 they would cost 1e-5 relative error at the low wavenumbers.) scale: returns
     scale * x, applied in the back-substitution (a free multiply in registers; the Poisson
     folds the inverse FFT's 1/N into it instead of a pass of its own)."""
-    n = r.shape[1]
+    return torch.stack(_back_planes(_forward_planes(r, lo, deni), up, deni, scale), dim=1)
+
+
+def _forward_planes(r, lo, deni):
     y = [r[:, 0] * deni[0]]
-    for k in range(1, n):
+    for k in range(1, r.shape[1]):
         y.append((r[:, k] - lo[k] * y[k - 1]) * deni[k])
+    return y
+
+
+def _back_planes(y, up, deni, scale):
+    n = len(y)
     sc = (lambda a: a) if scale is None else (lambda a: a * scale)
     x = [None] * n
     x[n - 1] = sc(y[n - 1])
     for k in range(n - 2, -1, -1):
         x[k] = sc(y[k]) - up[k] * deni[k] * x[k + 1]
-    return torch.stack(x, dim=1)
+    return x
+
+
+def tri_forward(r, lo, deni):
+    """tri_sweep's forward elimination alone: y (B, Nz, ...)."""
+    return torch.stack(_forward_planes(r, lo, deni), dim=1)
+
+
+def tri_back(y, up, deni, scale=None):
+    """tri_sweep's back-substitution alone, from tri_forward's y."""
+    return torch.stack(_back_planes(y.unbind(1), up, deni, scale), dim=1)
+
+
+def compiled_sweep(options, scale=None, passes: int | None = None):
+    """tri_sweep compiled: one kernel (passes=1: y stays in registers, Nz values per column,
+    so the launch configuration decides whether they spill), or two (passes=2: forward and
+    back-substitution each carry one value per column, at the price of writing and reading y:
+    twice the traffic, no spills). None: the module switch SWEEP_PASSES."""
+    passes = SWEEP_PASSES if passes is None else passes
+    comp = functools.partial(torch.compile, dynamic=False, options=options or None)
+    if passes == 1:
+        return comp(functools.partial(tri_sweep, scale=scale))
+    if passes != 2:
+        raise SolverError(f"SWEEP_PASSES={passes}: choose 1 or 2")
+    fwd, back = comp(tri_forward), comp(functools.partial(tri_back, scale=scale))
+    return lambda r, lo, up, deni: back(fwd(r, lo, deni), up, deni)
 
 
 def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool,
@@ -566,10 +599,8 @@ class Poisson:
                 self._zsolve = torch.compile(fn, dynamic=False) if pointwise else fn
                 self._zargs = (t(-deni * lo3)[..., None], t(deni * scale)[..., None], t(-cp)[..., None])
             else:                                       # 'thomas': the loop, eager; 'sweep': compiled
-                fn = functools.partial(tri_sweep, scale=scale)
-                if compiled and method == "sweep":
-                    fn = torch.compile(fn, dynamic=False, options=options or None)
-                self._zsolve = fn
+                self._zsolve = compiled_sweep(options, scale) if compiled and method == "sweep" else \
+                    functools.partial(tri_sweep, scale=scale)
                 z4 = lambda a: t(a).view(-1, 1, 1, 1)
                 self._zargs = (z4(lo), z4(up), sb)
 
@@ -613,6 +644,9 @@ FUSED_PLANE_SUM: bool = True
 # the new right-hand sides written over the previous ones (rk_predictor's in_place): fewer live
 # bytes, an extra kernel on the H100 in session 2 (re-measure with the 'inplace' bench variants)
 RHS_IN_PLACE: bool = False
+# the compiled Thomas sweeps (CN and Poisson) as one kernel (1) or as forward + back-substitution
+# kernels (2: no register pressure, twice the traffic; the 'sweep2' bench variants; untimed)
+SWEEP_PASSES: int = 1
 
 
 def compile_options() -> dict:
@@ -623,10 +657,11 @@ def compile_options() -> dict:
 def sweep_options(cfg) -> dict:
     """inductor options of the compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes,
     which inductor's default max_fusion_size (64) would cut into many kernels, each boundary a
-    round trip of the sweep's planes through memory; SWEEP_OPTIONS override. (Pointwise autotuning stays on: the
-    256-element block it picks, two columns a thread, ran the CN sweep at 20 us a field on the
-    H100; the untuned 512-element block, four columns a thread whose forward values spill, cost
-    ~96 us, inferred from the step times.)"""
+    round trip of the sweep's planes through memory; SWEEP_OPTIONS override. (Pointwise autotuning
+    stays on. In session 4 an earlier form of the sweep, one precomputed coefficient per plane in
+    the back-substitution, ran at 20 us a field on the H100 with a 256-element block; the present
+    form, up_k * deni_k, measured 95 us a field in session 6, which is why the CUDA default is the
+    dense GEMM.)"""
     return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, **SWEEP_OPTIONS}
 
 
@@ -668,10 +703,12 @@ class Channel:
             wmask=col(np.r_[np.ones(n - 1), 0.0]),
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        # 'auto': what measured fastest. CN: the Thomas sweep for compiled float32 CUDA runs (H100:
-        # 20 us a field against the 50 us SGEMM), the band for compiled CPU runs, dense eager. Poisson:
-        # the compiled Thomas sweep on the CPU (2 threads, mfu, band CN, interleaved runs: 31-33 vs
-        # 33-38 ms/step fp64, equal in fp32), the eigen basis elsewhere (the sweep is untimed on the GPU)
+        # 'auto': what measured fastest. CN: the band for compiled CPU runs, the dense GEMM elsewhere
+        # (H100, session 6, paper fp32: 2.09-2.10 ms/step against 2.50 for the compiled Thomas sweep,
+        # whose kernel now takes 95 us a field against the GEMM's 50; session 4 had timed it at 20 us
+        # in an earlier form). Poisson: the compiled Thomas sweep on the CPU (2 threads, mfu, band CN,
+        # interleaved runs: 31-33 vs 33-38 ms/step fp64, equal in fp32), the eigen basis elsewhere
+        # (H100: the sweep costs 1.17 ms/step more)
         compiled_cuda = self.use_compile and on_cuda
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
             ("sweep" if self.use_compile and not on_cuda else "eig")
@@ -683,9 +720,8 @@ class Channel:
         cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
         Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
         # the band measured faster on the compiled CPU (23 vs 59 ms/step fp32 mfu) but is L2-bound
-        # on the H100 (2b+1 shifted plane loads); float64 on CUDA keeps the dense GEMM, the one timed
-        auto = ("sweep" if dtype == torch.float32 else "dense") if compiled_cuda else \
-            ("band" if self.use_compile else "dense")
+        # on the H100 (2b+1 shifted plane loads)
+        auto = "band" if self.use_compile and not compiled_cuda else "dense"
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
         self.cn_mode = mode if cfg.implicit_z else "explicit"
         self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) if mode == "band" else None
@@ -747,7 +783,7 @@ class Channel:
             comp = functools.partial(torch.compile, dynamic=False, options=compile_options() or None)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
-            self._cnz = torch.compile(tri_sweep, dynamic=False, options=sweep_options(cfg))
+            self._cnz = compiled_sweep(sweep_options(cfg))
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------

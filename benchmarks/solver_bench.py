@@ -51,7 +51,7 @@ def time_steps(flow, n, t0=None):
 VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolson z-solve)
     "eager": (False, False, "auto", "auto"), "compile": (True, False, "auto", "auto"),
     "compile+graph": (True, True, "auto", "auto"), "graph": (False, True, "auto", "auto"),
-    "v5": (True, True, "eig", "dense"),                # the default before the sweeps (session 3)
+    "v5": (True, True, "eig", "dense"),                # session 3's default, the CUDA default again since session 6
     "thomas": (True, True, "thomas", "auto"), "scan": (True, True, "scan", "auto"),
     "band": (True, True, "eig", "band"), "dense": (True, True, "eig", "dense"),
     "cnscan": (True, True, "eig", "scan"), "allscan": (True, True, "scan", "scan"),
@@ -59,21 +59,30 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "sweep": (True, True, "eig", "sweep"), "psweep": (True, True, "sweep", "auto"),
     "allsweep": (True, True, "sweep", "sweep"), "sweep+cd": (True, True, "eig", "sweep"),
     "inline": (True, True, "sweep", "sweep"),          # allsweep, intermediates recomputed, not stored
-    "psum": (True, True, "eig", "sweep"),              # the default, u*'s plane sums in their own pass
+    "psum": (True, True, "eig", "sweep"),              # CN sweep, u*'s plane sums in their own pass
     "allsweep+psum": (True, True, "sweep", "sweep"),
-    "inplace": (True, True, "eig", "sweep"),           # the default, RHS written over the previous
+    "inplace": (True, True, "eig", "sweep"),           # CN sweep, RHS written over the previous
     "allsweep+inplace": (True, True, "sweep", "sweep"),
+    "dense+inplace": (True, True, "eig", "dense"), "dense+psum": (True, True, "eig", "dense"),
+    "sweep2": (True, True, "eig", "sweep"), "allsweep2": (True, True, "sweep", "sweep"),   # two-pass sweeps
+    "sweep+mat": (True, True, "eig", "sweep"), "allsweep+mat": (True, True, "sweep", "sweep"),
+    "sweep4": (True, True, "eig", "sweep"), "allsweep4": (True, True, "sweep", "sweep"),
+    "dense+bigfuse": (True, True, "eig", "dense"), "dense+inline": (True, True, "eig", "dense"),
 }
 # inductor options of the variants that differ only in how the passes are compiled
-OPTIONS = {"bigfuse": {"max_fusion_size": 512},
+OPTIONS = {"bigfuse": {"max_fusion_size": 512}, "dense+bigfuse": {"max_fusion_size": 512},
            "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
            # inductor stores a pointwise node read by several stencil taps (realize_*); with
            # the thresholds out of reach everything is recomputed in its consumer's kernel
            "inline": {"realize_reads_threshold": 1000, "realize_opcount_threshold": 100000,
                       "realize_acc_reads_threshold": 1000}}
+OPTIONS["dense+inline"] = OPTIONS["inline"]
 # options for the compiled Thomas sweeps only (their launch configuration; 'sweep' itself now
 # autotunes, as session 4's 'sweep+at' row did)
 SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True},
+              "sweep+mat": {"max_autotune_pointwise": True}, "allsweep+mat": {"max_autotune_pointwise": True},
+              # session 4's timed sweep+at fusion limit (4 Nz + 64 for Nz = 100)
+              "sweep4": {"max_fusion_size": 464}, "allsweep4": {"max_fusion_size": 464},
               # the sweeps keep inductor's defaults: each y_k has two users, and recomputing
               # both would grow the unrolled recurrence exponentially
               "inline": {"realize_reads_threshold": 4, "realize_opcount_threshold": 30,
@@ -81,9 +90,12 @@ SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True},
 
 
 # the solver's kernel-layout switches (module constants, read at construction) per variant
-SWITCH_DEFAULTS = {"FUSED_PLANE_SUM": S.FUSED_PLANE_SUM, "RHS_IN_PLACE": S.RHS_IN_PLACE}
+SWITCH_DEFAULTS = {"FUSED_PLANE_SUM": S.FUSED_PLANE_SUM, "RHS_IN_PLACE": S.RHS_IN_PLACE,
+                   "SWEEP_PASSES": S.SWEEP_PASSES}
 SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_SUM": False},
-            "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True}}
+            "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True},
+            "dense+inplace": {"RHS_IN_PLACE": True}, "dense+psum": {"FUSED_PLANE_SUM": False},
+            "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2}}
 
 
 def run(preset, dtype, batch, variant, n=60):
@@ -179,7 +191,10 @@ def main():
     ap.add_argument("--row-only", action="store_true", help=argparse.SUPPRESS)   # child of --isolate
     a = ap.parse_args()
     if a.profile:
-        S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(os.environ.get("SWEEP_VARIANT", ""), {}))
+        sv = os.environ.get("SWEEP_VARIANT", "")         # a variant's sweep options and switches
+        S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(sv, {}))
+        for name, value in SWITCHES.get(sv, {}).items():
+            setattr(S, name, value)
         cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "auto"),
                               cn_solve=os.environ.get("CN", "auto"))
         flow = S.Channel(cfg, batch=1, device="cuda", dtype=torch.float32)

@@ -411,24 +411,47 @@ def test_compiled_path_equals_eager(cn, poisson):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
 
-@pytest.mark.parametrize("switch", ["FUSED_PLANE_SUM", "RHS_IN_PLACE"])
-def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch):
+@pytest.mark.parametrize("switch,values", [("FUSED_PLANE_SUM", (True, False)), ("RHS_IN_PLACE", (True, False)),
+                                           ("SWEEP_PASSES", (1, 2))])
+def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values):
     """The GPU kernel-layout switches compute the same flow: U_b's float64 plane sums of u*
     taken inside the predictor or in a pass of their own (FUSED_PLANE_SUM), the new RHS
-    returned or written over the previous (RHS_IN_PLACE). Bitwise in eager code, to round-off
-    through the compiled passes (the CN sweep after the predictor, as on CUDA)."""
+    returned or written over the previous (RHS_IN_PLACE), the compiled Thomas sweeps as one
+    kernel or two (SWEEP_PASSES; compiled only). Bitwise in eager code, to round-off through the
+    compiled passes (the CN sweep after the predictor, as on CUDA; the Poisson sweep)."""
     cfg = small(nz=16, dt=0.0085, cn_solve="sweep")
     for comp in (False, True):
         out = []
-        for on in (True, False):
+        for on in values:
             monkeypatch.setattr(S, switch, on)
             f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=4)
             f.set_wall_velocity(random_wall(cfg, batch=2))
             f.advance(3)
             out.append((f.u.clone(), f.pop_log()["dpdx"]))
+        assert not comp or f.poisson_mode == "sweep"
         for a, b in zip(*out):
             err = float((a - b).abs().max())
             assert err == 0.0 if not comp else err < 1e-12 * max(1.0, float(b.abs().max())), err
+
+
+def test_two_pass_sweep_is_the_thomas_solve():
+    """tri_forward + tri_back (SWEEP_PASSES=2's kernels) equal the one-pass sweep bitwise and
+    solve the tridiagonal system (against a dense solve), with the Poisson's scale."""
+    g = torch.Generator().manual_seed(2)
+    n = 12
+    lo, up = torch.rand(n, generator=g, dtype=torch.float64), torch.rand(n, generator=g, dtype=torch.float64)
+    lo[0], up[-1] = 0.0, 0.0
+    di = 3.0 + torch.rand(n, generator=g, dtype=torch.float64)
+    T = torch.diag(di) + torch.diag(lo[1:], -1) + torch.diag(up[:-1], 1)
+    _, _, deni = S.thomas_factors(T.numpy())
+    deni = torch.tensor(deni).view(-1, 1, 1)
+    z3 = lambda a: a.view(-1, 1, 1)
+    r = torch.randn(2, n, 3, 5, generator=g, dtype=torch.float64)
+    one = S.tri_sweep(r, z3(lo), z3(up), deni, scale=0.25)
+    two = S.tri_back(S.tri_forward(r, z3(lo), deni), z3(up), deni, scale=0.25)
+    assert torch.equal(one, two)
+    ref = 0.25 * torch.linalg.solve(T, r.movedim(1, -1).unsqueeze(-1)).squeeze(-1).movedim(-1, 1)
+    assert (one - ref).abs().max() < 1e-13
 
 
 def test_time_integration_converges_at_second_order_or_better():
