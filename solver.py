@@ -947,6 +947,15 @@ class Channel:
             with torch.cuda.graph(g):
                 self._step_impl()
             self._graph = g
+            # cuBLAS keeps a 32 MiB workspace per (handle, stream): the default stream's, the
+            # warm-up stream's and the capture's (in the graph's private pool). Session 6's
+            # memory snapshots show three 32 MiB segments (15 B/pt of the paper grid at B = 1)
+            # in every variant with GEMMs and none in the all-sweep one. Replays use only the
+            # captured workspace, which the private pool keeps; the map is cleared here (as
+            # inductor's CUDA-graph trees do) so the other two can be released, and an eager
+            # GEMM later makes one anew. (Untimed on the GPU as of session 6.)
+            if hasattr(torch._C, "_cuda_clearCublasWorkspaces"):
+                torch._C._cuda_clearCublasWorkspaces()
         self._graph.replay()
 
     # ---- diagnostics --------------------------------------------------------------

@@ -130,6 +130,11 @@ def run(preset, dtype, batch, variant, n=60):
     seg_total = sum(sg["total_size"] for sg in segs)
     seg_active = sum(bl["size"] for sg in segs for bl in sg["blocks"] if bl["state"] == "active_allocated")
     seg_sizes = sorted((sg["total_size"] for sg in segs), reverse=True)[:12]
+    # segments by memory pool: (0, 0) is the default pool, any other one a CUDA graph's
+    pools = {}
+    for sg in segs:
+        key = str(tuple(sg.get("segment_pool_id", (0, 0))))
+        pools[key] = pools.get(key, 0) + sg["total_size"]
     npts = batch * cfg.nx * cfg.ny * cfg.nz
     ok = bool(flow.healthy.all()) and abs(float(flow.bulk_velocity().max()) - 1) < 1e-5
     div = float(flow.max_divergence().max())
@@ -141,6 +146,7 @@ def run(preset, dtype, batch, variant, n=60):
                 resident_bytes_per_point=resident / npts, warmup_s=warm,
                 segments_bytes_per_point=seg_total / npts, active_bytes_per_point=seg_active / npts,
                 largest_segments_mib=[round(x / 2 ** 20, 1) for x in seg_sizes],
+                pools_bytes_per_point={k: round(v / npts, 2) for k, v in pools.items()},
                 ok=ok, max_div=div)
 
 
