@@ -489,8 +489,11 @@ def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: b
     """Projection u = u* - f12 grad(phi), the uniform body force's velocity increment
     forcing*g_u(z), and the pressure update p += phi - (nu f12/2) D_z phi (CaNS
     correc.f90, updatep.f90), written in place into u, v, w, p (the state buffers: no copies,
-    and a CUDA graph's outputs are its inputs). gw, ww: ws += gw*ww first, as in divergence."""
+    and a CUDA graph's outputs are its inputs). gw, ww: ws += gw*ww first, as in divergence.
+    us = vs = ws = None: u* is in u, v, w already (each point is read before it is written)."""
     dxi, dyi, dzci, dzfi = c["dxi"], c["dyi"], c["dzci"], c["dzfi"]
+    if us is None:
+        us, vs, ws = u, v, w
     if gw is not None:
         ws = ws + gw * ww.unsqueeze(1)
     dphz = _zp_c(phi) - phi                            # zero on the top plane
@@ -524,14 +527,17 @@ def _linrec(x, y):
     return x[0] * y[0], x[1] * y[0] + y[1]
 
 
-def zmatmul(M, a):
+def zmatmul(M, a, out=None):
     """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
-    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies)."""
+    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a contiguous
+    buffer of a's shape to write into, other than a."""
     B, n = a.shape[0], a.shape[1]
     a2 = a.reshape(B, n, -1)
     if B == 1:
-        return torch.mm(M, a2[0]).view_as(a)
-    return torch.bmm(M.expand(B, n, n), a2).view_as(a)
+        r = torch.mm(M, a2[0], out=None if out is None else out.view(n, -1))
+    else:
+        r = torch.bmm(M.expand(B, n, n), a2, out=None if out is None else out.view(B, n, -1))
+    return r.view_as(a) if out is None else out
 
 
 class Poisson:
@@ -644,6 +650,9 @@ FUSED_PLANE_SUM: bool = True
 # the new right-hand sides written over the previous ones (rk_predictor's in_place): fewer live
 # bytes, an extra kernel on the H100 in session 2 (re-measure with the 'inplace' bench variants)
 RHS_IN_PLACE: bool = False
+# the dense CN GEMMs write u* into the state's u, v, w (dead until the correction rewrites them)
+# instead of new buffers: 3 fields fewer live through the Poisson phase (untimed on the GPU)
+CN_IN_STATE: bool = True
 # the compiled Thomas sweeps (CN and Poisson) as one kernel (1) or as forward + back-substitution
 # kernels (2: no register pressure, twice the traffic; the 'sweep2' bench variants; untimed)
 SWEEP_PASSES: int = 1
@@ -762,7 +771,7 @@ class Channel:
         # substep does not read them, so they are no part of the state or of a restart):
         # replaced each substep, or buffers overwritten when RHS_IN_PLACE (the module switches
         # are read here, once)
-        self.rhs_in_place, self.fused_plane_sum = RHS_IN_PLACE, FUSED_PLANE_SUM
+        self.rhs_in_place, self.fused_plane_sum, self.cn_in_state = RHS_IN_PLACE, FUSED_PLANE_SUM, CN_IN_STATE
         self._r = (z(), z(), z()) if self.rhs_in_place else (None, None, None)
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
         self._scal = torch.zeros((batch, len(SCALARS)), device=self.device, dtype=torch.float64)
@@ -882,6 +891,13 @@ class Channel:
                 us = self._cnz(us, *su)
                 vs = self._cnz(vs, *su)
                 ws = self._cnz(ws, *sw)
+            elif self.cn_in_state:
+                # the state's u, v, w are dead from the predictor to the correction, which
+                # writes them without reading them: the GEMMs write u* there, so u*, v*, w* hold
+                # no buffers of their own through the Poisson phase (3 fields: 12 B/pt in fp32)
+                us = zmatmul(s["Mu"], us, out=u)
+                vs = zmatmul(s["Mu"], vs, out=v)
+                ws = zmatmul(s["Mw"], ws, out=w)
             else:
                 us = zmatmul(s["Mu"], us)
                 vs = zmatmul(s["Mu"], vs)
@@ -890,6 +906,8 @@ class Channel:
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
         phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw), overwrite=True)
+        if us is u:                                      # u* in the state: the correction updates it in place
+            us = vs = ws = None
         self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w,
                    cfg.implicit_z, gw, ww)
         del us, vs, ws, phi

@@ -2,7 +2,7 @@
 (one field = Nx*Ny*Nz values), of the tensors the profiler tracks in that window. A proxy for where the
 GPU's peak sits: the CPU inductor backend fuses differently, so confirm on the device.
 
-    PYTHONPATH=. python benchmarks/cpu_memory.py [dense|band|scan]
+    PYTHONPATH=. python benchmarks/cpu_memory.py [dense|band|scan|sweep] [auto|eig|sweep]   # CN, Poisson
 """
 import json
 import os
@@ -16,7 +16,8 @@ from torch.profiler import ProfilerActivity, profile
 import solver as S
 
 torch.set_num_threads(2)
-cfg = S.Config.preset("mfu", compile=True, cn_solve=sys.argv[1] if len(sys.argv) > 1 else "dense")
+cfg = S.Config.preset("mfu", compile=True, cn_solve=sys.argv[1] if len(sys.argv) > 1 else "dense",
+                      poisson=sys.argv[2] if len(sys.argv) > 2 else "auto")
 f = S.Channel(cfg, batch=1, dtype=torch.float32)
 f.init_laminar(noise=0.2, vortices=0.2)
 f.advance(3)                                           # compile first

@@ -67,6 +67,7 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "sweep2": (True, True, "eig", "sweep"), "allsweep2": (True, True, "sweep", "sweep"),   # two-pass sweeps
     "sweep+mat": (True, True, "eig", "sweep"), "allsweep+mat": (True, True, "sweep", "sweep"),
     "sweep4": (True, True, "eig", "sweep"), "allsweep4": (True, True, "sweep", "sweep"),
+    "dense+cnbuf": (True, True, "eig", "dense"),      # the CN GEMMs into buffers of their own (session 6's timed default)
     "dense+bigfuse": (True, True, "eig", "dense"), "dense+inline": (True, True, "eig", "dense"),
 }
 # inductor options of the variants that differ only in how the passes are compiled
@@ -91,11 +92,12 @@ SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True},
 
 # the solver's kernel-layout switches (module constants, read at construction) per variant
 SWITCH_DEFAULTS = {"FUSED_PLANE_SUM": S.FUSED_PLANE_SUM, "RHS_IN_PLACE": S.RHS_IN_PLACE,
-                   "SWEEP_PASSES": S.SWEEP_PASSES}
+                   "SWEEP_PASSES": S.SWEEP_PASSES, "CN_IN_STATE": S.CN_IN_STATE}
 SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_SUM": False},
             "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True},
             "dense+inplace": {"RHS_IN_PLACE": True}, "dense+psum": {"FUSED_PLANE_SUM": False},
-            "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2}}
+            "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2},
+            "dense+cnbuf": {"CN_IN_STATE": False}}
 
 
 def run(preset, dtype, batch, variant, n=60):

@@ -411,15 +411,18 @@ def test_compiled_path_equals_eager(cn, poisson):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
 
-@pytest.mark.parametrize("switch,values", [("FUSED_PLANE_SUM", (True, False)), ("RHS_IN_PLACE", (True, False)),
-                                           ("SWEEP_PASSES", (1, 2))])
-def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values):
+@pytest.mark.parametrize("switch,values,cn", [("FUSED_PLANE_SUM", (True, False), "sweep"),
+                                              ("RHS_IN_PLACE", (True, False), "sweep"),
+                                              ("SWEEP_PASSES", (1, 2), "sweep"),
+                                              ("CN_IN_STATE", (True, False), "dense")])
+def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values, cn):
     """The GPU kernel-layout switches compute the same flow: U_b's float64 plane sums of u*
     taken inside the predictor or in a pass of their own (FUSED_PLANE_SUM), the new RHS
     returned or written over the previous (RHS_IN_PLACE), the compiled Thomas sweeps as one
-    kernel or two (SWEEP_PASSES; compiled only). Bitwise in eager code, to round-off through the
-    compiled passes (the CN sweep after the predictor, as on CUDA; the Poisson sweep)."""
-    cfg = small(nz=16, dt=0.0085, cn_solve="sweep")
+    kernel or two (SWEEP_PASSES; compiled only), the dense CN GEMMs writing u* into the state
+    or into buffers of their own (CN_IN_STATE). Bitwise in eager code, to round-off through the
+    compiled passes (the CN after the predictor, as on CUDA; the Poisson sweep)."""
+    cfg = small(nz=16, dt=0.0085, cn_solve=cn)
     for comp in (False, True):
         out = []
         for on in values:
