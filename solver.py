@@ -364,18 +364,18 @@ def thomas_sweeps(lo, di, up):
 
 
 def thomas_factors(T: np.ndarray):
-    """(lo, up, deni) of a tridiagonal T: its off-diagonals (lo[0] = up[-1] = 0) and the
-    inverse Thomas pivots, computed in float64."""
+    """(lo, cp, deni) of a tridiagonal T: its lower diagonal (lo[0] = 0), the back-substitution
+    coefficients cp_k = up_k / den_k (cp[-1] = 0) and the inverse Thomas pivots, in float64."""
     lo, up = np.r_[0.0, np.diag(T, -1)], np.r_[np.diag(T, 1), 0.0]
-    den, _ = thomas_sweeps(lo, np.diag(T).copy(), up)
-    return lo, up, 1.0 / den
+    den, cp = thomas_sweeps(lo, np.diag(T).copy(), up)
+    return lo, cp, 1.0 / den
 
 
 def thomas_coefficients(T: np.ndarray):
     """The Thomas sweeps of a tridiagonal T as two linear recurrences: forward
     y_k = a_k y_k-1 + b_k r_k, backward x_k = c_k x_k+1 + y_k. Returns (a, b, c)."""
-    lo, up, deni = thomas_factors(T)
-    return -lo * deni, deni, -up * deni
+    lo, cp, deni = thomas_factors(T)
+    return -lo * deni, deni, -cp
 
 
 def tri_scan(r, a, b, c, mode: str):
@@ -388,18 +388,20 @@ def tri_scan(r, a, b, c, mode: str):
     return x
 
 
-def tri_sweep(r, lo, up, deni, scale=None):
+def tri_sweep(r, lo, cp, deni, scale=None):
     """The Thomas solve along z (dim 1) written out plane by plane,
-    y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - up_k deni_k x_k+1 (lo, up: the off-diagonals;
-    deni: 1/pivot, from float64; all broadcastable against a plane r[:, k]: (Nz, 1, 1) for
-    the CN operators, per wavenumber pair for the Poisson). Every statement is pointwise over
-    the wall-parallel points, so the compiler fuses the unrolled loop into one kernel that
-    reads r once and writes x once, a thread per column, where a dense (Nz x Nz) GEMM is
-    compute-bound. (The Poisson's pivots are one spectrum-sized array; made on the fly in
-    float32 they would cost 1e-5 relative error at the low wavenumbers.) scale: returns
+    y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - cp_k x_k+1 (lo: the lower diagonal; deni:
+    1/pivot; cp_k = up_k/pivot_k; from float64; all broadcastable against a plane r[:, k]:
+    (Nz, 1, 1) for the CN operators, per wavenumber pair for the Poisson). Every statement is
+    pointwise over the wall-parallel points, so the compiler fuses the unrolled loop into one
+    kernel that reads r once and writes x once, a thread per column, where a dense (Nz x Nz)
+    GEMM is compute-bound. cp is its own array, not up_k * deni_k: the back-substitution then
+    needs no pivot, which one kernel would otherwise keep live in registers from the forward
+    sweep (Nz more values a column). (The Poisson's pivots are spectrum-sized; made on the fly
+    in float32 they would cost 1e-5 relative error at the low wavenumbers.) scale: returns
     scale * x, applied in the back-substitution (a free multiply in registers; the Poisson
     folds the inverse FFT's 1/N into it instead of a pass of its own)."""
-    return torch.stack(_back_planes(_forward_planes(r, lo, deni), up, deni, scale), dim=1)
+    return torch.stack(_back_planes(_forward_planes(r, lo, deni), cp, scale), dim=1)
 
 
 def _forward_planes(r, lo, deni):
@@ -409,13 +411,13 @@ def _forward_planes(r, lo, deni):
     return y
 
 
-def _back_planes(y, up, deni, scale):
+def _back_planes(y, cp, scale):
     n = len(y)
     sc = (lambda a: a) if scale is None else (lambda a: a * scale)
     x = [None] * n
     x[n - 1] = sc(y[n - 1])
     for k in range(n - 2, -1, -1):
-        x[k] = sc(y[k]) - up[k] * deni[k] * x[k + 1]
+        x[k] = sc(y[k]) - cp[k] * x[k + 1]
     return x
 
 
@@ -424,9 +426,9 @@ def tri_forward(r, lo, deni):
     return torch.stack(_forward_planes(r, lo, deni), dim=1)
 
 
-def tri_back(y, up, deni, scale=None):
+def tri_back(y, cp, scale=None):
     """tri_sweep's back-substitution alone, from tri_forward's y."""
-    return torch.stack(_back_planes(y.unbind(1), up, deni, scale), dim=1)
+    return torch.stack(_back_planes(y.unbind(1), cp, scale), dim=1)
 
 
 def compiled_sweep(options, scale=None, passes: int | None = None):
@@ -441,7 +443,7 @@ def compiled_sweep(options, scale=None, passes: int | None = None):
     if passes != 2:
         raise SolverError(f"SWEEP_PASSES={passes}: choose 1 or 2")
     fwd, back = comp(tri_forward), comp(functools.partial(tri_back, scale=scale))
-    return lambda r, lo, up, deni: back(fwd(r, lo, deni), up, deni)
+    return lambda r, lo, cp, deni: back(fwd(r, lo, deni), cp)
 
 
 def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool,
@@ -608,7 +610,7 @@ class Poisson:
                 self._zsolve = compiled_sweep(options, scale) if compiled and method == "sweep" else \
                     functools.partial(tri_sweep, scale=scale)
                 z4 = lambda a: t(a).view(-1, 1, 1, 1)
-                self._zargs = (z4(lo), z4(up), sb)
+                self._zargs = (z4(lo), t(cp)[..., None], sb)
 
     def solve(self, f, overwrite: bool = False):
         """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
@@ -666,12 +668,15 @@ def compile_options() -> dict:
 def sweep_options(cfg) -> dict:
     """inductor options of the compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes,
     which inductor's default max_fusion_size (64) would cut into many kernels, each boundary a
-    round trip of the sweep's planes through memory; SWEEP_OPTIONS override. (Pointwise autotuning
-    stays on. In session 4 an earlier form of the sweep, one precomputed coefficient per plane in
-    the back-substitution, ran at 20 us a field on the H100 with a 256-element block; the present
-    form, up_k * deni_k, measured 95 us a field in session 6, which is why the CUDA default is the
-    dense GEMM.)"""
-    return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, **SWEEP_OPTIONS}
+    round trip of the sweep's planes through memory. Pointwise autotuning stays on, and its
+    spill threshold is lifted. Inductor scores a launch configuration that spills more than 16
+    registers as infinitely slow. When both of its candidates spill, as a one-pass sweep over
+    Nz planes can, it keeps the first one, untimed: 512 elements on 2 warps, 8 columns a thread
+    (torch 2.13's autotune_to_one_config). That is the likely reason why session 6 measured the
+    CN sweep at 95 us a field, as slow as session 4's untuned launch, where session 4's tuned
+    256-element block ran at 20 us. Not yet confirmed on the GPU. SWEEP_OPTIONS override."""
+    return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, "triton.spill_threshold": 1 << 16,
+            **SWEEP_OPTIONS}
 
 
 RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
@@ -714,8 +719,8 @@ class Channel:
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
         # 'auto': what measured fastest. CN: the band for compiled CPU runs, the dense GEMM elsewhere
         # (H100, session 6, paper fp32: 2.09-2.10 ms/step against 2.50 for the compiled Thomas sweep,
-        # whose kernel now takes 95 us a field against the GEMM's 50; session 4 had timed it at 20 us
-        # in an earlier form). Poisson: the compiled Thomas sweep on the CPU (2 threads, mfu, band CN,
+        # whose kernel took 95 us a field against the GEMM's 50, before the precomputed cp and the
+        # lifted spill threshold, both untimed: sweep_options; session 4 had timed it at 20 us). Poisson: the compiled Thomas sweep on the CPU (2 threads, mfu, band CN,
         # interleaved runs: 31-33 vs 33-38 ms/step fp64, equal in fp32), the eigen basis elsewhere
         # (H100: the sweep costs 1.17 ms/step more)
         compiled_cuda = self.use_compile and on_cuda

@@ -446,12 +446,11 @@ def test_two_pass_sweep_is_the_thomas_solve():
     lo[0], up[-1] = 0.0, 0.0
     di = 3.0 + torch.rand(n, generator=g, dtype=torch.float64)
     T = torch.diag(di) + torch.diag(lo[1:], -1) + torch.diag(up[:-1], 1)
-    _, _, deni = S.thomas_factors(T.numpy())
-    deni = torch.tensor(deni).view(-1, 1, 1)
-    z3 = lambda a: a.view(-1, 1, 1)
+    lo_, cp, deni = (torch.tensor(a).view(-1, 1, 1) for a in S.thomas_factors(T.numpy()))
+    assert torch.equal(lo_.flatten(), lo)
     r = torch.randn(2, n, 3, 5, generator=g, dtype=torch.float64)
-    one = S.tri_sweep(r, z3(lo), z3(up), deni, scale=0.25)
-    two = S.tri_back(S.tri_forward(r, z3(lo), deni), z3(up), deni, scale=0.25)
+    one = S.tri_sweep(r, lo_, cp, deni, scale=0.25)
+    two = S.tri_back(S.tri_forward(r, lo_, deni), cp, scale=0.25)
     assert torch.equal(one, two)
     ref = 0.25 * torch.linalg.solve(T, r.movedim(1, -1).unsqueeze(-1)).squeeze(-1).movedim(-1, 1)
     assert (one - ref).abs().max() < 1e-13
