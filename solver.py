@@ -718,11 +718,12 @@ class Channel:
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
         # 'auto': what measured fastest. CN: the band for compiled CPU runs, the dense GEMM elsewhere
-        # (H100, session 6, paper fp32: 2.09-2.10 ms/step against 2.50 for the compiled Thomas sweep,
-        # whose kernel took 95 us a field against the GEMM's 50, before the precomputed cp and the
-        # lifted spill threshold, both untimed: sweep_options; session 4 had timed it at 20 us). Poisson: the compiled Thomas sweep on the CPU (2 threads, mfu, band CN,
-        # interleaved runs: 31-33 vs 33-38 ms/step fp64, equal in fp32), the eigen basis elsewhere
-        # (H100: the sweep costs 1.17 ms/step more)
+        # (H100, session 6, paper fp32: 2.09-2.10 ms/step against 2.50 for the compiled Thomas
+        # sweep, whose kernel took 95 us a field against the GEMM's 50; session 4 had timed it at
+        # 20 us; the precomputed cp and the lifted spill threshold, sweep_options, are untimed).
+        # Poisson: the compiled Thomas sweep on the CPU (2 threads, mfu, band CN, interleaved runs:
+        # 31-33 vs 33-38 ms/step fp64, equal in fp32), the eigen basis elsewhere (H100: the sweep
+        # costs 1.17 ms/step more)
         compiled_cuda = self.use_compile and on_cuda
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
             ("sweep" if self.use_compile and not on_cuda else "eig")
