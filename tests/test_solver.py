@@ -394,11 +394,12 @@ def test_reset_member_after_blowup_is_clean():
 
 
 
-@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep")])
+@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep"), ("dense", "eig")])
 def test_compiled_path_equals_eager(cn, poisson):
     """The GPU code path (torch.compile'd fused stencils, in-place state updates; the banded CN
-    of compiled CPU runs, or the unrolled Thomas sweeps: the CN default of compiled CUDA runs,
-    and the Poisson option), compiled here for the CPU, computes the eager flow to round-off."""
+    and sweep Poisson of compiled CPU runs, the unrolled Thomas sweeps, or the dense CN GEMM
+    writing into the state + eig Poisson: the compiled CUDA defaults), compiled here for the
+    CPU, computes the eager flow to round-off."""
     cfg = small(nz=24, dt=0.0085, cn_solve=cn, poisson=poisson)
     out = []
     for comp in (False, True):
@@ -406,7 +407,7 @@ def test_compiled_path_equals_eager(cn, poisson):
         f.set_wall_velocity(random_wall(cfg, batch=2))
         f.advance(3)
         out.append((f.u.clone(), f.p.clone(), f.pop_log()["dpdx"]))
-    assert f.cn_mode == ("band" if cn == "auto" else "sweep") and f.poisson_mode == "sweep"
+    assert f.cn_mode == {"auto": "band"}.get(cn, cn) and f.poisson_mode == {"auto": "sweep"}.get(poisson, poisson)
     for a, b in zip(*out):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
