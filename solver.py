@@ -925,6 +925,8 @@ class Channel:
         force = 0.0
         for s in self.rk:
             force = force + self._substep(s)
+        if not self.rhs_in_place:                        # the next step's first substep does not read them
+            self._r = (None, None, None)
         self._speed.copy_(self._speedf(self.u, self.v, self.w, self.c))   # CFL of the new state
         self._update_scalars(-force / self.cfg.dt)
 

@@ -5,7 +5,8 @@
 #   BASE    (when runs/base exists: an older tree, made with benchmarks/make_base.sh COMMIT and
 #           carried) its rows BASE_PLAN first, the same-machine baseline for the new rows
 #   CODE    pack inductor's generated code (the compiled graphs and their kernels) as inductor_code.tgz
-#   PROFILE kernel profile of the paper grid, fp32, B=1 (env POISSON, CN: the z-solves; PROFILE_S)
+#   PROFILE kernel profile of the paper grid, fp32, B=1 (env POISSON, CN: the z-solves; VARIANT: a
+#           bench variant's options and switches; PROFILE_S)
 #   ES      a paper field tiled from the mfu field, then one short ES generation (time per actuation)
 #   EVAL    the four-case evaluation on the paper domain over short windows (timing)
 #   PAPEROPP noctrl + opposition (re-sensed every step) on the paper domain, the paper's 100 t.u.

@@ -100,14 +100,19 @@ SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_S
             "dense+cnbuf": {"CN_IN_STATE": False}}
 
 
-def run(preset, dtype, batch, variant, n=60):
-    compile_, graph, poisson, cn = VARIANTS[variant]
+def configure(variant):
+    """Set the solver's inductor options and kernel-layout switches for a variant ('' = defaults)."""
     S.COMPILE_OPTIONS.clear()
     S.COMPILE_OPTIONS.update(OPTIONS.get(variant, {}))
     S.SWEEP_OPTIONS.clear()
     S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(variant, {}))
     for name, default in SWITCH_DEFAULTS.items():
         setattr(S, name, SWITCHES.get(variant, {}).get(name, default))
+
+
+def run(preset, dtype, batch, variant, n=60):
+    compile_, graph, poisson, cn = VARIANTS[variant]
+    configure(variant)
     cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn)
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()
@@ -199,10 +204,7 @@ def main():
     ap.add_argument("--row-only", action="store_true", help=argparse.SUPPRESS)   # child of --isolate
     a = ap.parse_args()
     if a.profile:
-        sv = os.environ.get("SWEEP_VARIANT", "")         # a variant's sweep options and switches
-        S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(sv, {}))
-        for name, value in SWITCHES.get(sv, {}).items():
-            setattr(S, name, value)
+        configure(os.environ.get("VARIANT", ""))         # a variant's options and switches (z-solves: POISSON, CN)
         cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "auto"),
                               cn_solve=os.environ.get("CN", "auto"))
         flow = S.Channel(cfg, batch=1, device="cuda", dtype=torch.float32)

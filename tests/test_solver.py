@@ -477,3 +477,13 @@ def test_time_integration_converges_at_second_order_or_better():
         out[n] = f.u.clone()
     e = [float((out[n] - out[160]).abs().max()) for n in (10, 20, 40)]
     assert e[0] / e[1] > 4.0 and e[1] / e[2] > 3.8, e
+
+
+def test_no_rhs_is_held_between_steps(monkeypatch):
+    """The next step's first substep (rho = 0) does not read the previous RHS, so a step
+    releases them (3 fields of live memory); with RHS_IN_PLACE the buffers persist by design."""
+    for in_place in (False, True):
+        monkeypatch.setattr(S, "RHS_IN_PLACE", in_place)
+        f = random_flow(small(nz=8), batch=1, seed=1)
+        f.advance(2)
+        assert all((r is None) != in_place for r in f._r)
