@@ -83,7 +83,8 @@ class Config:
                                 # 'auto' = sweep when compiled on the CPU, else eig (the fastest measured:
                                 # on the H100 the sweep costs 1.2 ms/step more, paper fp32)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
-                                # (matmul), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
+                                # (matmul), 'block' (the truncated inverse as a block-tridiagonal batched
+                                # matmul over overlapping z-windows), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
                                 # loop unrolled, fused by the compiler); 'auto' = band for
                                 # compiled CPU runs, else dense (on the H100 the fastest measured)
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
@@ -113,8 +114,8 @@ class Config:
             raise SolverError(f"poisson='{self.poisson}': choose 'auto', 'eig', 'thomas', 'scan' or 'sweep'")
         if self.gr < 0:
             raise SolverError("gr must be >= 0")
-        if self.cn_solve not in ("auto", "band", "dense", "scan", "sweep"):
-            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'dense', 'scan' or 'sweep'")
+        if self.cn_solve not in ("auto", "band", "block", "dense", "scan", "sweep"):
+            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'block', 'dense', 'scan' or 'sweep'")
 
 
 # ----------------------------------------------------------------------------------
@@ -352,6 +353,33 @@ def apply_band(C, a):
     return out
 
 
+def block_size(n: int, b: int) -> int | None:
+    """Smallest divisor s of n with b <= s <= n/3: z-blocks of s planes, each of whose rows
+    reaches at most b planes, see only their own and the two neighbouring blocks."""
+    return next((s for s in range(max(b, 1), n // 3 + 1) if n % s == 0), None)
+
+
+def block_matrix(M: np.ndarray, s: int) -> np.ndarray:
+    """M (band-truncated, half-bandwidth <= s) as (n/s, s, 3s) blocks: Mb[i, r, c] =
+    M[i s + r, (i - 1) s + c] (zero outside M), the rows of block i against the z-window of
+    blocks i-1, i, i+1 of an input padded by s zero planes on either side."""
+    n = M.shape[0]
+    Mp = np.pad(M, ((0, 0), (s, s)))
+    return np.stack([Mp[i * s:(i + 1) * s, i * s:i * s + 3 * s] for i in range(n // s)])
+
+
+def zmatmul_block(Mb, ap, out):
+    """out = M a along z with M in blocks (block_matrix) and ap = a padded by s zero planes
+    either side, (B, n + 2s, Ny, Nx): one batched GEMM per flow over the n/s overlapping
+    windows of 3s planes (a strided view, no copy), 3s/n of the dense GEMM's work."""
+    nb, s = Mb.shape[0], Mb.shape[1]
+    N = ap.shape[2] * ap.shape[3]
+    for f in range(ap.shape[0]):
+        win = ap[f].as_strided((nb, 3 * s, N), (s * N, N, 1))
+        torch.bmm(Mb, win, out=out[f].view(nb, s, N))
+    return out
+
+
 def thomas_sweeps(lo, di, up):
     """LU of a tridiagonal system along axis 0 (lo[0] and up[-1] unused; trailing axes are
     independent systems): returns (den, cp) of the Thomas sweeps
@@ -467,7 +495,10 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
         rhs = None
     # for U_b, float64 accumulation
     us_sum = us.sum(dim=(-2, -1), dtype=torch.float64) if plane_sum else None
-    if cn is not None and cn[0] == "band":
+    if cn is not None and cn[0] == "pad":                # 'block' CN: u* padded for zmatmul_block
+        pad = lambda a: torch.nn.functional.pad(a, (0, 0, 0, 0, cn[1], cn[1]))
+        us, vs, ws = pad(us), pad(vs), pad(ws)
+    elif cn is not None and cn[0] == "band":
         _, Cu, Cw, gw = cn
         us, vs = apply_band(Cu, us), apply_band(Cu, vs)
         ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
@@ -739,7 +770,14 @@ class Channel:
         auto = "band" if self.use_compile and not compiled_cuda else "dense"
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
         self.cn_mode = mode if cfg.implicit_z else "explicit"
-        self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) if mode == "band" else None
+        self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) \
+            if mode == "band" or self.cn_mode == "block" else None
+        self.cn_block = None
+        if self.cn_mode == "block":
+            self.cn_block = block_size(n, self.cn_band)
+            if self.cn_block is None:
+                raise SolverError(f"cn_solve='block': nz={n} has no divisor between the band half-width "
+                                  f"{self.cn_band} and nz/3; use 'dense'")
         self.rk = []
         for (gam, rho), cd, (Mu, Mw) in zip(zip(RK_GAMMA, RK_RHO), cds, Ms):
             f12 = (gam + rho) * cfg.dt
@@ -747,7 +785,8 @@ class Channel:
                 # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
                 keep = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= self.cn_band
                 Mu, Mw = np.where(keep, Mu, 0.0), np.where(keep, Mw, 0.0)
-                Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
+                if mode == "band":
+                    Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
             gu = Mu.sum(axis=1)
             # the coefficients are 0-d tensors, not Python floats, so one compiled graph
             # serves all three substeps instead of one specialisation each
@@ -757,7 +796,10 @@ class Channel:
                 Mu=t(Mu), Mw=t(Mw), gu=col(gu), gw=col(cd * Mw @ bw),
                 wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=self.device),
                 gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), cn=None)
-            if self.cn_band is not None:
+            if self.cn_block is not None:
+                s["cn"] = ("pad", self.cn_block)
+                s["Mub"], s["Mwb"] = t(block_matrix(Mu, self.cn_block)), t(block_matrix(Mw, self.cn_block))
+            elif self.cn_band is not None:
                 s["cn"] = ("band", t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
             elif self.cn_mode == "sweep":
                 # not fused into the predictor: its own compiled kernel (one graph serves u, v,
@@ -890,8 +932,14 @@ class Channel:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
         ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
         gw = None
-        if cfg.implicit_z and s["cn"] is None:
-            if self.cn_mode == "sweep":
+        if cfg.implicit_z and (s["cn"] is None or self.cn_block is not None):
+            if self.cn_block is not None:
+                # u* comes padded by the predictor; into the state as for the dense GEMM
+                out = (u, v, w) if self.cn_in_state else tuple(torch.empty_like(u) for _ in range(3))
+                us = zmatmul_block(s["Mub"], us, out[0])
+                vs = zmatmul_block(s["Mub"], vs, out[1])
+                ws = zmatmul_block(s["Mwb"], ws, out[2])
+            elif self.cn_mode == "sweep":
                 su, sw = s["sweep"]
                 # one at a time, so each input is freed before the next output is allocated
                 us = self._cnz(us, *su)

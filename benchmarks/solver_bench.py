@@ -69,6 +69,8 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "sweep4": (True, True, "eig", "sweep"), "allsweep4": (True, True, "sweep", "sweep"),
     "dense+cnbuf": (True, True, "eig", "dense"),      # the CN GEMMs into buffers of their own (session 6's timed default)
     "dense+bigfuse": (True, True, "eig", "dense"), "dense+inline": (True, True, "eig", "dense"),
+    # the band-truncated CN inverse as block-tridiagonal batched GEMMs over overlapping z-windows
+    "block": (True, True, "eig", "block"), "block+inplace": (True, True, "eig", "block"),
 }
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512}, "dense+bigfuse": {"max_fusion_size": 512},
@@ -97,7 +99,7 @@ SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_S
             "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True},
             "dense+inplace": {"RHS_IN_PLACE": True}, "dense+psum": {"FUSED_PLANE_SUM": False},
             "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2},
-            "dense+cnbuf": {"CN_IN_STATE": False}}
+            "dense+cnbuf": {"CN_IN_STATE": False}, "block+inplace": {"RHS_IN_PLACE": True}}
 
 
 def configure(variant):

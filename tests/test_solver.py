@@ -357,11 +357,12 @@ def test_cli_resume_equals_uninterrupted(tmp_path):
     assert np.array_equal(pa["uu"], pb["uu"]) and np.array_equal(pa["U"], pb["U"])
 
 
-@pytest.mark.parametrize("mode", ["band", "scan", "sweep"])
+@pytest.mark.parametrize("mode", ["band", "block", "scan", "sweep"])
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 2e-6)])
 def test_banded_and_scan_crank_nicolson_equal_dense(mode, dtype, tol):
-    """The truncated-band CN inverse and the associative-scan Thomas solve are the dense
-    inverse to round-off."""
+    """The truncated-band CN inverse (as a stencil, or as block-tridiagonal GEMMs over
+    overlapping z-windows) and the associative-scan Thomas solve are the dense inverse to
+    round-off."""
     cfg = small(nz=40, gr=1.8, dt=0.0085)
     out = []
     for mode in (mode, "dense"):
@@ -373,6 +374,21 @@ def test_banded_and_scan_crank_nicolson_equal_dense(mode, dtype, tol):
         [np.linalg.inv(np.eye(40) - 1e-6 * S.Grid(cfg).lap_centre("dirichlet"))], 2.2e-16) < 39
     for a, b in zip(out[0], out[1]):
         assert (a - b).abs().max() < tol * max(1.0, float(b.abs().max())), (a - b).abs().max()
+
+
+def test_block_crank_nicolson_blocks_and_refusal():
+    """block_matrix puts every band entry of M into its z-window (the windowed product is M a
+    exactly), and a grid whose nz has no block size is refused with a clear error."""
+    rng = np.random.default_rng(0)
+    n, b, s = 12, 3, 4
+    M = np.where(np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= b, rng.standard_normal((n, n)), 0.0)
+    a = torch.tensor(rng.standard_normal((2, n, 3, 2)))
+    out = torch.empty_like(a)
+    S.zmatmul_block(torch.tensor(S.block_matrix(M, s)), torch.nn.functional.pad(a, (0, 0, 0, 0, s, s)), out)
+    assert torch.allclose(out, torch.einsum("kj,bjyx->bkyx", torch.tensor(M), a), atol=1e-13)
+    assert S.block_size(12, 3) == 3 and S.block_size(12, 5) is None and S.block_size(100, 9) == 10
+    with pytest.raises(S.SolverError, match="no divisor"):
+        S.Channel(small(nz=17, dt=0.0085, cn_solve="block"))
 
 
 def test_reset_member_after_blowup_is_clean():
@@ -394,7 +410,7 @@ def test_reset_member_after_blowup_is_clean():
 
 
 
-@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep"), ("dense", "eig")])
+@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep"), ("dense", "eig"), ("block", "eig")])
 def test_compiled_path_equals_eager(cn, poisson):
     """The GPU code path (torch.compile'd fused stencils, in-place state updates; the banded CN
     and sweep Poisson of compiled CPU runs, the unrolled Thomas sweeps, or the dense CN GEMM
@@ -415,7 +431,8 @@ def test_compiled_path_equals_eager(cn, poisson):
 @pytest.mark.parametrize("switch,values,cn", [("FUSED_PLANE_SUM", (True, False), "sweep"),
                                               ("RHS_IN_PLACE", (True, False), "sweep"),
                                               ("SWEEP_PASSES", (1, 2), "sweep"),
-                                              ("CN_IN_STATE", (True, False), "dense")])
+                                              ("CN_IN_STATE", (True, False), "dense"),
+                                              ("CN_IN_STATE", (True, False), "block")])
 def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values, cn):
     """The GPU kernel-layout switches compute the same flow: U_b's float64 plane sums of u*
     taken inside the predictor or in a pass of their own (FUSED_PLANE_SUM), the new RHS
@@ -423,7 +440,7 @@ def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values, cn):
     kernel or two (SWEEP_PASSES; compiled only), the dense CN GEMMs writing u* into the state
     or into buffers of their own (CN_IN_STATE). Bitwise in eager code, to round-off through the
     compiled passes (the CN after the predictor, as on CUDA; the Poisson sweep)."""
-    cfg = small(nz=16, dt=0.0085, cn_solve=cn)
+    cfg = small(nz=24 if cn == "block" else 16, dt=0.0085, cn_solve=cn)    # block: nz needs a divisor >= b
     for comp in (False, True):
         out = []
         for on in values:
