@@ -359,24 +359,27 @@ def block_size(n: int, b: int) -> int | None:
     return next((s for s in range(max(b, 1), n // 3 + 1) if n % s == 0), None)
 
 
-def block_matrix(M: np.ndarray, s: int) -> np.ndarray:
-    """M (band-truncated, half-bandwidth <= s) as (n/s, s, 3s) blocks: Mb[i, r, c] =
-    M[i s + r, (i - 1) s + c] (zero outside M), the rows of block i against the z-window of
-    blocks i-1, i, i+1 of an input padded by s zero planes on either side."""
+def block_matrix(M: np.ndarray, s: int):
+    """M (band-truncated, half-bandwidth <= s) in z-blocks of s rows: the first and last
+    blocks against their 2s-plane windows, (s, 2s) each, and the interior blocks i = 1..n/s-2
+    against the 3s planes of blocks i-1, i, i+1, (n/s - 2, s, 3s)."""
     n = M.shape[0]
-    Mp = np.pad(M, ((0, 0), (s, s)))
-    return np.stack([Mp[i * s:(i + 1) * s, i * s:i * s + 3 * s] for i in range(n // s)])
+    mid = np.stack([M[i * s:(i + 1) * s, (i - 1) * s:(i + 2) * s] for i in range(1, n // s - 1)])
+    return M[:s, :2 * s], mid, M[n - s:, n - 2 * s:]
 
 
-def zmatmul_block(Mb, ap, out):
-    """out = M a along z with M in blocks (block_matrix) and ap = a padded by s zero planes
-    either side, (B, n + 2s, Ny, Nx): one batched GEMM per flow over the n/s overlapping
-    windows of 3s planes (a strided view, no copy), 3s/n of the dense GEMM's work."""
-    nb, s = Mb.shape[0], Mb.shape[1]
-    N = ap.shape[2] * ap.shape[3]
-    for f in range(ap.shape[0]):
-        win = ap[f].as_strided((nb, 3 * s, N), (s * N, N, 1))
-        torch.bmm(Mb, win, out=out[f].view(nb, s, N))
+def zmatmul_block(Mb, a, out):
+    """out = M a along z, M as block_matrix's (first, interior, last) blocks: per flow one
+    batched GEMM over the interior's overlapping 3s-plane windows of a (a strided view, no
+    copy) and two small GEMMs for the end blocks; 3s/n of the dense GEMM's work."""
+    first, mid, last = Mb
+    s, nb = first.shape[0], mid.shape[0]
+    n, N = a.shape[1], a.shape[2] * a.shape[3]
+    for f in range(a.shape[0]):
+        af, of = a[f].view(n, N), out[f].view(n, N)
+        torch.mm(first, af[:2 * s], out=of[:s])
+        torch.bmm(mid, af.as_strided((nb, 3 * s, N), (s * N, N, 1)), out=of[s:n - s].view(nb, s, N))
+        torch.mm(last, af[n - 2 * s:], out=of[n - s:])
     return out
 
 
@@ -495,10 +498,7 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
         rhs = None
     # for U_b, float64 accumulation
     us_sum = us.sum(dim=(-2, -1), dtype=torch.float64) if plane_sum else None
-    if cn is not None and cn[0] == "pad":                # 'block' CN: u* padded for zmatmul_block
-        pad = lambda a: torch.nn.functional.pad(a, (0, 0, 0, 0, cn[1], cn[1]))
-        us, vs, ws = pad(us), pad(vs), pad(ws)
-    elif cn is not None and cn[0] == "band":
+    if cn is not None and cn[0] == "band":
         _, Cu, Cw, gw = cn
         us, vs = apply_band(Cu, us), apply_band(Cu, vs)
         ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
@@ -797,8 +797,7 @@ class Channel:
                 wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=self.device),
                 gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), cn=None)
             if self.cn_block is not None:
-                s["cn"] = ("pad", self.cn_block)
-                s["Mub"], s["Mwb"] = t(block_matrix(Mu, self.cn_block)), t(block_matrix(Mw, self.cn_block))
+                s["Mub"], s["Mwb"] = (tuple(t(m) for m in block_matrix(M, self.cn_block)) for M in (Mu, Mw))
             elif self.cn_band is not None:
                 s["cn"] = ("band", t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
             elif self.cn_mode == "sweep":
@@ -932,9 +931,9 @@ class Channel:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
         ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
         gw = None
-        if cfg.implicit_z and (s["cn"] is None or self.cn_block is not None):
+        if cfg.implicit_z and s["cn"] is None:
             if self.cn_block is not None:
-                # u* comes padded by the predictor; into the state as for the dense GEMM
+                # into the state, as the dense GEMM
                 out = (u, v, w) if self.cn_in_state else tuple(torch.empty_like(u) for _ in range(3))
                 us = zmatmul_block(s["Mub"], us, out[0])
                 vs = zmatmul_block(s["Mub"], vs, out[1])

@@ -384,7 +384,7 @@ def test_block_crank_nicolson_blocks_and_refusal():
     M = np.where(np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= b, rng.standard_normal((n, n)), 0.0)
     a = torch.tensor(rng.standard_normal((2, n, 3, 2)))
     out = torch.empty_like(a)
-    S.zmatmul_block(torch.tensor(S.block_matrix(M, s)), torch.nn.functional.pad(a, (0, 0, 0, 0, s, s)), out)
+    S.zmatmul_block(tuple(torch.tensor(m) for m in S.block_matrix(M, s)), a, out)
     assert torch.allclose(out, torch.einsum("kj,bjyx->bkyx", torch.tensor(M), a), atol=1e-13)
     assert S.block_size(12, 3) == 3 and S.block_size(12, 5) is None and S.block_size(100, 9) == 10
     with pytest.raises(S.SolverError, match="no divisor"):
