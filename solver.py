@@ -368,11 +368,12 @@ def block_matrix(M: np.ndarray, s: int):
     return M[:s, :2 * s], mid, M[n - s:, n - 2 * s:]
 
 
-def zmatmul_block(Mb, a, out):
-    """out = M a along z, M as block_matrix's (first, interior, last) blocks: per flow one
-    batched GEMM over the interior's overlapping 3s-plane windows of a (a strided view, no
-    copy) and two small GEMMs for the end blocks; 3s/n of the dense GEMM's work."""
+def zmatmul_block(Mb, a, out=None):
+    """M a along z, M as block_matrix's (first, interior, last) blocks: per flow one batched
+    GEMM over the interior's overlapping 3s-plane windows of a (a strided view, no copy) and
+    two small GEMMs for the end blocks; 3s/n of the dense GEMM's work. out: as zmatmul's."""
     first, mid, last = Mb
+    out = torch.empty_like(a) if out is None else out
     s, nb = first.shape[0], mid.shape[0]
     n, N = a.shape[1], a.shape[2] * a.shape[3]
     for f in range(a.shape[0]):
@@ -932,29 +933,22 @@ class Channel:
         ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
         gw = None
         if cfg.implicit_z and s["cn"] is None:
-            if self.cn_block is not None:
-                # into the state, as the dense GEMM
-                out = (u, v, w) if self.cn_in_state else tuple(torch.empty_like(u) for _ in range(3))
-                us = zmatmul_block(s["Mub"], us, out[0])
-                vs = zmatmul_block(s["Mub"], vs, out[1])
-                ws = zmatmul_block(s["Mwb"], ws, out[2])
-            elif self.cn_mode == "sweep":
+            if self.cn_mode == "sweep":
                 su, sw = s["sweep"]
                 # one at a time, so each input is freed before the next output is allocated
                 us = self._cnz(us, *su)
                 vs = self._cnz(vs, *su)
                 ws = self._cnz(ws, *sw)
-            elif self.cn_in_state:
+            else:                                        # the dense or the block GEMMs
+                mm, Mu, Mw = (zmatmul_block, s["Mub"], s["Mwb"]) if self.cn_block is not None else \
+                    (zmatmul, s["Mu"], s["Mw"])
                 # the state's u, v, w are dead from the predictor to the correction, which
                 # writes them without reading them: the GEMMs write u* there, so u*, v*, w* hold
                 # no buffers of their own through the Poisson phase (3 fields: 12 B/pt in fp32)
-                us = zmatmul(s["Mu"], us, out=u)
-                vs = zmatmul(s["Mu"], vs, out=v)
-                ws = zmatmul(s["Mw"], ws, out=w)
-            else:
-                us = zmatmul(s["Mu"], us)
-                vs = zmatmul(s["Mu"], vs)
-                ws = zmatmul(s["Mw"], ws)
+                out = (u, v, w) if self.cn_in_state else (None, None, None)
+                us = mm(Mu, us, out[0])
+                vs = mm(Mu, vs, out[1])
+                ws = mm(Mw, ws, out[2])
             gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
