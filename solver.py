@@ -649,13 +649,17 @@ class Poisson:
         the caller): every field-sized buffer saved is 4-8 bytes per grid point."""
         if self.method == "eig":
             g = zmatmul(self.Vi, f)
+            # f is not needed again: with overwrite it is the caller's temporary, and Python >= 3.11
+            # hands a call its argument's only reference, so it is freed here. Then two
+            # field-sized buffers are live at once (g and its spectrum, then g and phi), not three.
+            # (On the H100 the resident figure did not change, session 8: the step's peak is
+            # in the predictor phase.)
+            del f
             gh = torch.fft.rfft2(g)
-            del g
             gh.mul_(self.inv)
-            out = f if overwrite else torch.empty_like(f)
-            torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=out)   # unscaled: 1/N is in inv
+            torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=g)   # unscaled: 1/N is in inv
             del gh
-            return zmatmul(self.V, out)
+            return zmatmul(self.V, g)
         fh = torch.view_as_real(torch.fft.rfft2(f))
         ph = self._zsolve(fh, *self._zargs)
         del fh

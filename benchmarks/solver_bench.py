@@ -71,7 +71,13 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "dense+bigfuse": (True, True, "eig", "dense"), "dense+inline": (True, True, "eig", "dense"),
     # the band-truncated CN inverse as block-tridiagonal batched GEMMs over overlapping z-windows
     "block": (True, True, "eig", "block"), "block+inplace": (True, True, "eig", "block"),
+    # +ws: cuBLAS workspaces of 8 x 16 KiB (CUBLAS_WORKSPACE_CONFIG=:16:8) instead of 32 MiB each
+    "sweep+ws": (True, True, "eig", "sweep"), "inplace+ws": (True, True, "eig", "sweep"),
+    "dense+inplace+ws": (True, True, "eig", "dense"),
 }
+# environment of a variant's row (read by CUDA libraries at their first use: set in the isolated
+# row's process before it starts, and by configure for rows run in this process)
+ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in ("sweep+ws", "inplace+ws", "dense+inplace+ws")}
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512}, "dense+bigfuse": {"max_fusion_size": 512},
            "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
@@ -99,7 +105,8 @@ SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_S
             "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True},
             "dense+inplace": {"RHS_IN_PLACE": True}, "dense+psum": {"FUSED_PLANE_SUM": False},
             "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2},
-            "dense+cnbuf": {"CN_IN_STATE": False}, "block+inplace": {"RHS_IN_PLACE": True}}
+            "dense+cnbuf": {"CN_IN_STATE": False}, "block+inplace": {"RHS_IN_PLACE": True},
+            "inplace+ws": {"RHS_IN_PLACE": True}, "dense+inplace+ws": {"RHS_IN_PLACE": True}}
 
 
 def configure(variant):
@@ -110,6 +117,7 @@ def configure(variant):
     S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(variant, {}))
     for name, default in SWITCH_DEFAULTS.items():
         setattr(S, name, SWITCHES.get(variant, {}).get(name, default))
+    os.environ.update(ENVS.get(variant, {}))
 
 
 def run(preset, dtype, batch, variant, n=60):
@@ -167,7 +175,7 @@ def run_isolated(preset, dtype, batch, variant, timeout):
     row = f"{preset}:{str(dtype).split('.')[-1]}:{batch}:{variant}"
     cmd = [sys.executable, os.path.abspath(__file__), "--no-check", "--plan", row, "--row-only"]
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env={**os.environ, **ENVS.get(variant, {})})
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
         if p.returncode == 0 and lines:
             return json.loads(lines[-1])
