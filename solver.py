@@ -574,6 +574,14 @@ def zmatmul(M, a, out=None):
     return r.view_as(a) if out is None else out
 
 
+def spectral_divide(gr, lam, lxy, scale: float):
+    """In place, gr *= scale / (lam_k + lxy_ji), and 0 for the null mode (where the sum is 0):
+    the eig Poisson's division of the spectrum, gr = view_as_real of it (B, Nz, Ny, Nx/2+1, 2)."""
+    den = lam + lxy
+    gr.mul_(torch.where(den == 0, 0.0, scale / den).unsqueeze(-1))
+    return gr
+
+
 class Poisson:
     """Solves D_xx phi + D_yy phi + D_zz phi = f with periodic x, y and homogeneous
     Neumann z; the mean (the null space) is set to zero volume-weighted mean.
@@ -607,14 +615,24 @@ class Poisson:
             lam[k0] = 0.0
             V = Q / d[:, None]                          # D^-1/2 Q
             Vi = Q.T * d[None, :]                       # Q^T D^1/2
-            den = lam[:, None, None] + lxy[None]
-            den[k0, 0, 0] = 1.0
-            inv = 1.0 / den
-            inv[k0, 0, 0] = 0.0                         # null space -> zero volume mean
-            inv /= cfg.nx * cfg.ny                      # the inverse FFT's 1/N, saving it a pass
             self.V = torch.tensor(V, dtype=rdtype, device=device)
             self.Vi = torch.tensor(Vi, dtype=rdtype, device=device)
-            self.inv = torch.tensor(inv, dtype=rdtype, device=device)
+            self.scale = 1.0 / (cfg.nx * cfg.ny)        # the inverse FFT's 1/N, saving it a pass
+            self.on_the_fly = INV_ON_THE_FLY
+            if self.on_the_fly:
+                # the eigenvalues of D_xx + D_yy + D_zz, lam_k + lxy_ji, summed in the division's
+                # compiled kernel instead of stored (a spectrum-sized array: 2 B/pt in float32, a
+                # 14 MiB segment on the paper grid). Both terms are <= 0, so the sum does not
+                # cancel; it is exactly zero only for the null mode (lam[k0], lxy[0, 0] exact zeros)
+                self.lam = torch.tensor(lam, dtype=rdtype, device=device).view(-1, 1, 1)
+                self.lxy = torch.tensor(lxy, dtype=rdtype, device=device)
+                self._divide = torch.compile(spectral_divide, dynamic=False) if compiled else spectral_divide
+            else:
+                den = lam[:, None, None] + lxy[None]
+                den[k0, 0, 0] = 1.0
+                inv = self.scale / den
+                inv[k0, 0, 0] = 0.0                     # null space -> zero volume mean
+                self.inv = torch.tensor(inv, dtype=rdtype, device=device)
         else:
             n = cfg.nz
             lo = np.array([A[k, k - 1] if k > 0 else 0.0 for k in range(n)])
@@ -656,7 +674,10 @@ class Poisson:
             # in the predictor phase.)
             del f
             gh = torch.fft.rfft2(g)
-            gh.mul_(self.inv)
+            if self.on_the_fly:
+                self._divide(torch.view_as_real(gh), self.lam, self.lxy, self.scale)
+            else:
+                gh.mul_(self.inv)
             torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=g)   # unscaled: 1/N is in inv
             del gh
             return zmatmul(self.V, g)
@@ -694,6 +715,10 @@ CN_IN_STATE: bool = True
 # the compiled Thomas sweeps (CN and Poisson) as one kernel (1) or as forward + back-substitution
 # kernels (2: no register pressure, twice the traffic; the 'sweep2' bench variants; untimed)
 SWEEP_PASSES: int = 1
+# the eig Poisson's 1/(lam_k + lxy) computed in its (compiled) division kernel instead of read from
+# a stored spectrum-sized array: 2 B/pt less in float32 (the 'sweep+ws+fly' bench variant; off
+# until it is timed on the GPU)
+INV_ON_THE_FLY: bool = False
 
 
 def compile_options() -> dict:
@@ -753,13 +778,11 @@ class Channel:
             wmask=col(np.r_[np.ones(n - 1), 0.0]),
         )
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        # 'auto': what measured fastest. CN: the band for compiled CPU runs, the dense GEMM elsewhere
-        # (H100, session 6, paper fp32: 2.09-2.10 ms/step against 2.50 for the compiled Thomas
-        # sweep, whose kernel took 95 us a field against the GEMM's 50; session 4 had timed it at
-        # 20 us; the precomputed cp and the lifted spill threshold, sweep_options, are untimed).
-        # Poisson: the compiled Thomas sweep on the CPU (2 threads, mfu, band CN, interleaved runs:
-        # 31-33 vs 33-38 ms/step fp64, equal in fp32), the eigen basis elsewhere (H100: the sweep
-        # costs 1.17 ms/step more)
+        # 'auto': what measured fastest. CN: the band for compiled CPU runs, the compiled sweep for
+        # compiled float32 CUDA runs, the dense GEMM elsewhere (below). Poisson: the compiled
+        # Thomas sweep on the CPU (2 threads, mfu, band CN, interleaved runs: 31-33 vs 33-38
+        # ms/step fp64, equal in fp32), the eigen basis elsewhere (H100, session 6: the sweep
+        # then cost 1.17 ms/step more)
         compiled_cuda = self.use_compile and on_cuda
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
             ("sweep" if self.use_compile and not on_cuda else "eig")
@@ -771,8 +794,11 @@ class Channel:
         cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
         Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
         # the band measured faster on the compiled CPU (23 vs 59 ms/step fp32 mfu) but is L2-bound
-        # on the H100 (2b+1 shifted plane loads)
-        auto = "band" if self.use_compile and not compiled_cuda else "dense"
+        # on the H100 (2b+1 shifted plane loads). On the H100 (session 8, paper grid, B = 1), the
+        # compiled Thomas sweep in float32: 1.856-1.858 ms/step against 2.118 for the dense GEMM;
+        # in float64 the dense GEMM: 3.386 (session 6) against 4.769 for the sweep
+        sweep32 = compiled_cuda and dtype == torch.float32
+        auto = "sweep" if sweep32 else ("band" if self.use_compile and not compiled_cuda else "dense")
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
         self.cn_mode = mode if cfg.implicit_z else "explicit"
         self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) \

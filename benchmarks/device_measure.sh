@@ -5,13 +5,15 @@
 #   BASE    (when runs/base exists: an older tree, made with benchmarks/make_base.sh COMMIT and
 #           carried) its rows BASE_PLAN first, the same-machine baseline for the new rows
 #   CODE    pack inductor's generated code (the compiled graphs and their kernels) as inductor_code.tgz
-#   PROFILE kernel profile of the paper grid, fp32, B=1 (env POISSON, CN: the z-solves; VARIANT: a
+#   PROFILE kernel profile of the paper grid, fp32, B=PROFILE_B (1) (env POISSON, CN: the z-solves; VARIANT: a
 #           bench variant's options and switches; PROFILE_S)
 #   ES      a paper field tiled from the mfu field, then one short ES generation (time per actuation)
 #   EVAL    the four-case evaluation on the paper domain over short windows (timing)
 #   PAPEROPP noctrl + opposition (re-sensed every step) on the paper domain, the paper's 100 t.u.
 #   OPP     opposition held (every 0) vs continuous (every 1) on the mfu, window WOPP t.u.
 #   MARL    a one-episode pretraining chunk on the mfu (throughput)
+# First runs compile: the float32 CUDA default (the compiled CN sweep) autotunes for 60-120 s per
+# grid shape on a fresh machine (session 8), hence the stage time-outs (env *_S).
 # Small results are packed into $OUT/results.tgz (the device returns at most 8 files). Needs
 # runs/fields/mfu_field.h5 (carry runs/fields). Examples:
 #   bash benchmarks/device_measure.sh                                  # bench + profile + ES
@@ -35,39 +37,39 @@ if [ "${CODE:-0}" = 1 ]; then
   find /tmp/torchinductor_* -name '*.py' -size -2M 2>/dev/null | tar czf $R/inductor_code.tgz -T - 2>/dev/null; el "code packed"
 fi
 if [ "${PROFILE:-1}" = 1 ]; then
-  timeout ${PROFILE_S:-40} python benchmarks/solver_bench.py --profile > $R/profile.txt 2>&1; el "profile rc=$?"
+  timeout ${PROFILE_S:-150} python benchmarks/solver_bench.py --profile > $R/profile.txt 2>&1; el "profile rc=$?"
 fi
 [ -f runs/random_policy.pt ] || python -c "import policy as P; P.save_policy('runs/random_policy.pt', P.PolicyNet(), {'note': 'random init, timing only'})"
 if [ "${ES:-1}" = 1 ] || [ "${EVAL:-0}" = 1 ] || [ "${PAPEROPP:-0}" = 1 ]; then
-  timeout 60 python solver.py --preset paper --init runs/fields/mfu_field.h5 --tile 4 4 --time ${TILE_T:-0.085} \
+  timeout ${TILE_S:-150} python solver.py --preset paper --init runs/fields/mfu_field.h5 --tile 4 4 --time ${TILE_T:-0.085} \
     --out runs/paper_tile > $R/tile.log 2>&1; el "tile rc=$?"
   cp runs/paper_tile/field.h5 runs/fields/paper_field.h5
 fi
 if [ "${ES:-1}" = 1 ]; then
-  timeout 110 python refine_es.py --preset paper --generations 1 --settle 1 --score 4 --name es_timing \
+  timeout ${ES_S:-200} python refine_es.py --preset paper --generations 1 --settle 1 --score 4 --name es_timing \
     --warm_start runs/random_policy.pt --init runs/fields/paper_field.h5 > $R/es_timing.log 2>&1; el "es rc=$?"
   cp runs/es_timing/es_summary.json $R/ 2>/dev/null
 fi
 if [ "${EVAL:-0}" = 1 ]; then
-  timeout 80 python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 --settle 0.425 \
+  timeout ${EVAL_S:-200} python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 --settle 0.425 \
     --window-learnt 8.5 --window-baseline 4.25 --block-min 1 --no-progress \
     --gru-marl runs/random_policy.pt --es runs/random_policy.pt --out runs/eval_timing > $R/eval_timing.log 2>&1; el "eval rc=$?"
 fi
 if [ "${PAPEROPP:-0}" = 1 ]; then
-  timeout 200 python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 \
+  timeout ${PAPEROPP_S:-300} python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 \
     --cases noctrl,opposition --no-progress --out runs/eval_opp > $R/eval_opp.log 2>&1; el "paper opposition rc=$?"
   cp runs/eval_opp/summary.json $R/opp_summary.json 2>/dev/null
 fi
 if [ "${OPP:-0}" = 1 ]; then
   for E in 0 1; do
-    timeout 55 python evaluate.py --domain mfu --init runs/fields/mfu_field.h5 --init-member 1 --spinup 0 \
+    timeout ${OPP_S:-150} python evaluate.py --domain mfu --init runs/fields/mfu_field.h5 --init-member 1 --spinup 0 \
       --cases noctrl,opposition --opposition-every $E --window-baseline ${WOPP:-40} --block-min 5 --no-progress \
       --out runs/opp_every$E > $R/opp_every$E.log 2>&1; el "opposition every=$E rc=$?"
     cp runs/opp_every$E/summary.json $R/opp_every${E}_summary.json 2>/dev/null
   done
 fi
 if [ "${MARL:-0}" = 1 ]; then
-  timeout 70 python pretrain_marl.py --preset mfu --bank runs/fields/mfu_field.h5 --run-name marl_tp \
+  timeout ${MARL_S:-180} python pretrain_marl.py --preset mfu --bank runs/fields/mfu_field.h5 --run-name marl_tp \
     --episodes 1 --episode-actuations 30 --baseline-actuations 4 --learning-starts 8 --save-every 1 --eval-every 0 \
     > $R/marl.log 2>&1; el "marl rc=$?"
   cp runs/marl_tp/summary.json $R/marl_summary.json 2>/dev/null

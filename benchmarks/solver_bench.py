@@ -74,10 +74,11 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     # +ws: cuBLAS workspaces of 8 x 16 KiB (CUBLAS_WORKSPACE_CONFIG=:16:8) instead of 32 MiB each
     "sweep+ws": (True, True, "eig", "sweep"), "inplace+ws": (True, True, "eig", "sweep"),
     "dense+inplace+ws": (True, True, "eig", "dense"),
+    "sweep+ws+fly": (True, True, "eig", "sweep"),    # + the eig Poisson's 1/eigenvalue on the fly
 }
 # environment of a variant's row (read by CUDA libraries at their first use: set in the isolated
 # row's process before it starts, and by configure for rows run in this process)
-ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in ("sweep+ws", "inplace+ws", "dense+inplace+ws")}
+ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in ("sweep+ws", "inplace+ws", "dense+inplace+ws", "sweep+ws+fly")}
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512}, "dense+bigfuse": {"max_fusion_size": 512},
            "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
@@ -100,13 +101,15 @@ SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True},
 
 # the solver's kernel-layout switches (module constants, read at construction) per variant
 SWITCH_DEFAULTS = {"FUSED_PLANE_SUM": S.FUSED_PLANE_SUM, "RHS_IN_PLACE": S.RHS_IN_PLACE,
-                   "SWEEP_PASSES": S.SWEEP_PASSES, "CN_IN_STATE": S.CN_IN_STATE}
+                   "SWEEP_PASSES": S.SWEEP_PASSES, "CN_IN_STATE": S.CN_IN_STATE,
+                   "INV_ON_THE_FLY": S.INV_ON_THE_FLY}
 SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_SUM": False},
             "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True},
             "dense+inplace": {"RHS_IN_PLACE": True}, "dense+psum": {"FUSED_PLANE_SUM": False},
             "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2},
             "dense+cnbuf": {"CN_IN_STATE": False}, "block+inplace": {"RHS_IN_PLACE": True},
-            "inplace+ws": {"RHS_IN_PLACE": True}, "dense+inplace+ws": {"RHS_IN_PLACE": True}}
+            "inplace+ws": {"RHS_IN_PLACE": True}, "dense+inplace+ws": {"RHS_IN_PLACE": True},
+            "sweep+ws+fly": {"INV_ON_THE_FLY": True}}
 
 
 def configure(variant):
@@ -204,7 +207,7 @@ def main():
     ap.add_argument("--out", default=os.environ.get("OUT", "runs/bench"), help="folder for bench.json")
     ap.add_argument("--variants", default="eager,compile,compile+graph,thomas",
                     help="comma-separated: " + ", ".join(VARIANTS))
-    ap.add_argument("--profile", action="store_true", help="only profile paper/float32/B=1 kernels")
+    ap.add_argument("--profile", action="store_true", help="only profile paper/float32 kernels (env PROFILE_B: batch, default 1)")
     ap.add_argument("--no-check", action="store_true", help="skip the compile+graph vs eager check")
     ap.add_argument("--plan", default="", help="explicit rows preset:dtype:batch:variant,... "
                     "(e.g. paper:float32:1:compile+graph); overrides --quick/--variants")
@@ -217,7 +220,8 @@ def main():
         configure(os.environ.get("VARIANT", ""))         # a variant's options and switches (z-solves: POISSON, CN)
         cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "auto"),
                               cn_solve=os.environ.get("CN", "auto"))
-        flow = S.Channel(cfg, batch=1, device="cuda", dtype=torch.float32)
+        B = int(os.environ.get("PROFILE_B", "1"))      # batch size of the profiled flows
+        flow = S.Channel(cfg, batch=B, device="cuda", dtype=torch.float32)
         flow.init_laminar(noise=0.2, vortices=0.2)
         flow.advance(5)
         torch.cuda.synchronize()

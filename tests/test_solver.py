@@ -130,6 +130,27 @@ def test_poisson_float32_accuracy_on_stretched_grid(method):
     assert float((p - ref).abs().max() / ref.abs().max()) < 2e-6
 
 
+@pytest.mark.parametrize("dtype,compiled,tol", [(F64, False, 1e-13), (torch.float32, False, 2e-6),
+                                               (torch.float32, True, 2e-6)])
+def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, tol):
+    """INV_ON_THE_FLY: the eig solve's 1/(lam + lxy) made in the division kernel gives the
+    stored inverse's solution (paper z-grid, float32 against float64), the null mode included:
+    the solution keeps zero volume mean."""
+    cfg = S.Config(**{**S.Config.preset("paper").__dict__, "nx": 16, "ny": 8})
+    g = S.Grid(cfg)
+    gen = torch.Generator().manual_seed(1)
+    f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64, generator=gen)
+    f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 128)
+    ref = S.Poisson(g, "cpu", F64, "eig").solve(f)
+    monkeypatch.setattr(S, "INV_ON_THE_FLY", True)
+    ps = S.Poisson(g, "cpu", dtype, "eig", compiled=compiled)
+    assert ps.on_the_fly and not hasattr(ps, "inv")
+    p = ps.solve(f.to(dtype)).double()
+    assert float((p - ref).abs().max() / ref.abs().max()) < tol
+    mean = (p * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3)) / ref.abs().max()
+    assert float(mean.abs().max()) < 1e3 * tol
+
+
 def test_divergence_free_after_every_substep_with_transpiration():
     cfg = small()
     f = random_flow(cfg, batch=2)
