@@ -662,23 +662,25 @@ class Poisson:
                 z4 = lambda a: t(a).view(-1, 1, 1, 1)
                 self._zargs = (z4(lo), t(cp)[..., None], sb)
 
-    def solve(self, f, overwrite: bool = False):
+    def solve(self, f, overwrite: bool = False, scratch=None):
         """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
-        the caller): every field-sized buffer saved is 4-8 bytes per grid point."""
+        the caller): every field-sized buffer saved is 4-8 bytes per grid point. scratch: a
+        field-sized buffer whose contents are dead (eig: it holds the solve's physical-space
+        intermediate instead of a new buffer; phi never aliases it)."""
         if self.method == "eig":
-            g = zmatmul(self.Vi, f)
+            g = zmatmul(self.Vi, f, out=scratch)
             # f is not needed again: with overwrite it is the caller's temporary, and Python >= 3.11
             # hands a call its argument's only reference, so it is freed here. Then two
             # field-sized buffers are live at once (g and its spectrum, then g and phi), not three.
-            # (On the H100 the resident figure did not change, session 8: the step's peak is
-            # in the predictor phase.)
+            # (The H100's resident figure did not change with it, session 8: the step's peak
+            # lies elsewhere.)
             del f
             gh = torch.fft.rfft2(g)
             if self.on_the_fly:
                 self._divide(torch.view_as_real(gh), self.lam, self.lxy, self.scale)
             else:
                 gh.mul_(self.inv)
-            torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=g)   # unscaled: 1/N is in inv
+            torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=g)   # unscaled: 1/N is in the division
             del gh
             return zmatmul(self.V, g)
         fh = torch.view_as_real(torch.fft.rfft2(f))
@@ -982,7 +984,9 @@ class Channel:
             gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
         # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
         inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
-        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw), overwrite=True)
+        # without u* in the state, the state's u is dead until the correction: the Poisson's scratch
+        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw), overwrite=True,
+                                 scratch=None if us is u else u)
         if us is u:                                      # u* in the state: the correction updates it in place
             us = vs = ws = None
         self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w,

@@ -75,10 +75,11 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "sweep+ws": (True, True, "eig", "sweep"), "inplace+ws": (True, True, "eig", "sweep"),
     "dense+inplace+ws": (True, True, "eig", "dense"),
     "sweep+ws+fly": (True, True, "eig", "sweep"),    # + the eig Poisson's 1/eigenvalue on the fly
+    "inplace+ws+fly": (True, True, "eig", "sweep"),  # + RHS_IN_PLACE
 }
 # environment of a variant's row (read by CUDA libraries at their first use: set in the isolated
 # row's process before it starts, and by configure for rows run in this process)
-ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in ("sweep+ws", "inplace+ws", "dense+inplace+ws", "sweep+ws+fly")}
+ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in ("sweep+ws", "inplace+ws", "dense+inplace+ws", "sweep+ws+fly", "inplace+ws+fly")}
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512}, "dense+bigfuse": {"max_fusion_size": 512},
            "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
@@ -109,7 +110,7 @@ SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_S
             "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2},
             "dense+cnbuf": {"CN_IN_STATE": False}, "block+inplace": {"RHS_IN_PLACE": True},
             "inplace+ws": {"RHS_IN_PLACE": True}, "dense+inplace+ws": {"RHS_IN_PLACE": True},
-            "sweep+ws+fly": {"INV_ON_THE_FLY": True}}
+            "sweep+ws+fly": {"INV_ON_THE_FLY": True}, "inplace+ws+fly": {"INV_ON_THE_FLY": True, "RHS_IN_PLACE": True}}
 
 
 def configure(variant):
