@@ -567,6 +567,11 @@ def zmatmul(M, a, out=None):
     buffer of a's shape to write into, other than a."""
     B, n = a.shape[0], a.shape[1]
     a2 = a.reshape(B, n, -1)
+    if B > 1 and ZMATMUL_PER_FLOW:                      # B launches of the B = 1 GEMM
+        o = torch.empty_like(a2) if out is None else out.view(B, n, -1)
+        for b in range(B):
+            torch.mm(M, a2[b], out=o[b])
+        return o.view_as(a) if out is None else out
     if B == 1:
         r = torch.mm(M, a2[0], out=None if out is None else out.view(n, -1))
     else:
@@ -721,6 +726,10 @@ SWEEP_PASSES: int = 1
 # a stored spectrum-sized array: 2 B/pt less in float32 (the 'sweep+ws+fly' bench variant; off
 # until it is timed on the GPU)
 INV_ON_THE_FLY: bool = False
+# zmatmul with B > 1 flows as B GEMMs of one flow each instead of one batched GEMM: the per-flow
+# time at B = 8 and 24 is 2.5-7.5 % above B = 1 on the H100 (session 8), cause unprofiled; this
+# is one candidate (the 'sweep+loop' bench variant; untimed)
+ZMATMUL_PER_FLOW: bool = False
 
 
 def compile_options() -> dict:

@@ -76,6 +76,8 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     "dense+inplace+ws": (True, True, "eig", "dense"),
     "sweep+ws+fly": (True, True, "eig", "sweep"),    # + the eig Poisson's 1/eigenvalue on the fly
     "inplace+ws+fly": (True, True, "eig", "sweep"),  # + RHS_IN_PLACE
+    "sweep+loop": (True, True, "eig", "sweep"),      # B > 1: the eig Poisson's GEMMs one flow at a time
+    "dense+loop": (True, True, "eig", "dense"),      # B > 1: every z-GEMM one flow at a time
 }
 # environment of a variant's row (read by CUDA libraries at their first use: set in the isolated
 # row's process before it starts, and by configure for rows run in this process)
@@ -103,14 +105,15 @@ SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True},
 # the solver's kernel-layout switches (module constants, read at construction) per variant
 SWITCH_DEFAULTS = {"FUSED_PLANE_SUM": S.FUSED_PLANE_SUM, "RHS_IN_PLACE": S.RHS_IN_PLACE,
                    "SWEEP_PASSES": S.SWEEP_PASSES, "CN_IN_STATE": S.CN_IN_STATE,
-                   "INV_ON_THE_FLY": S.INV_ON_THE_FLY}
+                   "INV_ON_THE_FLY": S.INV_ON_THE_FLY, "ZMATMUL_PER_FLOW": S.ZMATMUL_PER_FLOW}
 SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_SUM": False},
             "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True},
             "dense+inplace": {"RHS_IN_PLACE": True}, "dense+psum": {"FUSED_PLANE_SUM": False},
             "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2},
             "dense+cnbuf": {"CN_IN_STATE": False}, "block+inplace": {"RHS_IN_PLACE": True},
             "inplace+ws": {"RHS_IN_PLACE": True}, "dense+inplace+ws": {"RHS_IN_PLACE": True},
-            "sweep+ws+fly": {"INV_ON_THE_FLY": True}, "inplace+ws+fly": {"INV_ON_THE_FLY": True, "RHS_IN_PLACE": True}}
+            "sweep+ws+fly": {"INV_ON_THE_FLY": True}, "inplace+ws+fly": {"INV_ON_THE_FLY": True, "RHS_IN_PLACE": True},
+            "sweep+loop": {"ZMATMUL_PER_FLOW": True}, "dense+loop": {"ZMATMUL_PER_FLOW": True}}
 
 
 def configure(variant):

@@ -151,6 +151,27 @@ def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, 
     assert float(mean.abs().max()) < 1e3 * tol
 
 
+def test_zmatmul_per_flow_equals_batched(monkeypatch):
+    """ZMATMUL_PER_FLOW (B GEMMs of one flow) gives the batched GEMM's product, into a given
+    buffer and into a new one, and the same flow over 5 steps of a batch of 3."""
+    gen = torch.Generator().manual_seed(2)
+    M = torch.randn(10, 10, dtype=F64, generator=gen)
+    a = torch.randn(3, 10, 4, 6, dtype=F64, generator=gen)
+    ref = torch.einsum("kl,blyx->bkyx", M, a)
+    monkeypatch.setattr(S, "ZMATMUL_PER_FLOW", True)
+    out = torch.empty_like(a)
+    assert S.zmatmul(M, a, out) is out
+    assert torch.allclose(out, ref, atol=1e-13) and torch.allclose(S.zmatmul(M, a), ref, atol=1e-13)
+    runs = []
+    for per_flow in (False, True):
+        monkeypatch.setattr(S, "ZMATMUL_PER_FLOW", per_flow)
+        f = random_flow(small(cn_solve="dense"), batch=3)
+        f.set_wall_velocity(random_wall(small(), batch=3))
+        f.advance(5)
+        runs.append(torch.cat([f.u, f.v, f.w, f.p]))
+    assert torch.allclose(runs[0], runs[1], atol=1e-12, rtol=0), (runs[0] - runs[1]).abs().max()
+
+
 def test_divergence_free_after_every_substep_with_transpiration():
     cfg = small()
     f = random_flow(cfg, batch=2)
