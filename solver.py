@@ -85,8 +85,8 @@ class Config:
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
                                 # (matmul), 'block' (the truncated inverse as a block-tridiagonal batched
                                 # matmul over overlapping z-windows), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
-                                # loop unrolled, fused by the compiler); 'auto' = band for
-                                # compiled CPU runs, else dense (on the H100 the fastest measured)
+                                # loop unrolled, fused by the compiler); 'auto' = the fastest measured:
+                                # band for compiled CPU runs, sweep for compiled float32 CUDA runs, else dense
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
@@ -813,7 +813,7 @@ class Channel:
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
         self.cn_mode = mode if cfg.implicit_z else "explicit"
         self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) \
-            if mode == "band" or self.cn_mode == "block" else None
+            if self.cn_mode in ("band", "block") else None
         self.cn_block = None
         if self.cn_mode == "block":
             self.cn_block = block_size(n, self.cn_band)
@@ -827,7 +827,7 @@ class Channel:
                 # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
                 keep = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= self.cn_band
                 Mu, Mw = np.where(keep, Mu, 0.0), np.where(keep, Mw, 0.0)
-                if mode == "band":
+                if self.cn_mode == "band":
                     Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
             gu = Mu.sum(axis=1)
             # the coefficients are 0-d tensors, not Python floats, so one compiled graph

@@ -81,7 +81,7 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
 }
 # environment of a variant's row (read by CUDA libraries at their first use: set in the isolated
 # row's process before it starts, and by configure for rows run in this process)
-ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in ("sweep+ws", "inplace+ws", "dense+inplace+ws", "sweep+ws+fly", "inplace+ws+fly")}
+ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in VARIANTS if "+ws" in v}
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512}, "dense+bigfuse": {"max_fusion_size": 512},
            "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},

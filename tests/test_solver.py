@@ -153,7 +153,7 @@ def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, 
 
 def test_zmatmul_per_flow_equals_batched(monkeypatch):
     """ZMATMUL_PER_FLOW (B GEMMs of one flow) gives the batched GEMM's product, into a given
-    buffer and into a new one, and the same flow over 5 steps of a batch of 3."""
+    buffer and into a new one (the flow: test_kernel_layout_switches_keep_the_flow)."""
     gen = torch.Generator().manual_seed(2)
     M = torch.randn(10, 10, dtype=F64, generator=gen)
     a = torch.randn(3, 10, 4, 6, dtype=F64, generator=gen)
@@ -162,14 +162,6 @@ def test_zmatmul_per_flow_equals_batched(monkeypatch):
     out = torch.empty_like(a)
     assert S.zmatmul(M, a, out) is out
     assert torch.allclose(out, ref, atol=1e-13) and torch.allclose(S.zmatmul(M, a), ref, atol=1e-13)
-    runs = []
-    for per_flow in (False, True):
-        monkeypatch.setattr(S, "ZMATMUL_PER_FLOW", per_flow)
-        f = random_flow(small(cn_solve="dense"), batch=3)
-        f.set_wall_velocity(random_wall(small(), batch=3))
-        f.advance(5)
-        runs.append(torch.cat([f.u, f.v, f.w, f.p]))
-    assert torch.allclose(runs[0], runs[1], atol=1e-12, rtol=0), (runs[0] - runs[1]).abs().max()
 
 
 def test_divergence_free_after_every_substep_with_transpiration():
@@ -474,13 +466,17 @@ def test_compiled_path_equals_eager(cn, poisson):
                                               ("RHS_IN_PLACE", (True, False), "sweep"),
                                               ("SWEEP_PASSES", (1, 2), "sweep"),
                                               ("CN_IN_STATE", (True, False), "dense"),
-                                              ("CN_IN_STATE", (True, False), "block")])
+                                              ("CN_IN_STATE", (True, False), "block"),
+                                              ("ZMATMUL_PER_FLOW", (False, True), "dense"),
+                                              ("INV_ON_THE_FLY", (False, True), "dense")])
 def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values, cn):
     """The GPU kernel-layout switches compute the same flow: U_b's float64 plane sums of u*
     taken inside the predictor or in a pass of their own (FUSED_PLANE_SUM), the new RHS
     returned or written over the previous (RHS_IN_PLACE), the compiled Thomas sweeps as one
     kernel or two (SWEEP_PASSES; compiled only), the dense CN GEMMs writing u* into the state
-    or into buffers of their own (CN_IN_STATE). Bitwise in eager code, to round-off through the
+    or into buffers of their own (CN_IN_STATE), the z-GEMMs of a batch one flow at a time
+    (ZMATMUL_PER_FLOW), the eig Poisson's inverse eigenvalues made on the fly (INV_ON_THE_FLY;
+    eager only, the compiled runs take the sweep Poisson). Bitwise in eager code, to round-off through the
     compiled passes (the CN after the predictor, as on CUDA; the Poisson sweep)."""
     cfg = small(nz=24 if cn == "block" else 16, dt=0.0085, cn_solve=cn)    # block: nz needs a divisor >= b
     for comp in (False, True):
