@@ -46,6 +46,13 @@ import numpy as np
 import torch
 from torch._higher_order_ops.associative_scan import associative_scan
 
+# cuBLAS workspaces of 8 x 16 KiB instead of PyTorch's 32 MiB (Hopper) per handle: 5 B/pt less on
+# the paper grid at B = 1 in fp32, at the same speed there and on the mfu batch (H100, sessions 9
+# and 10). The variable is process-wide and read at the first GEMM on the GPU, so it is only a
+# default here: a value the user set wins, and a process that ran a CUDA GEMM before importing
+# this module keeps its workspaces. (":16:8" is also one of cuBLAS's deterministic settings.)
+os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":16:8")
+
 __all__ = ["Config", "PRESETS", "Grid", "Channel", "SolverError", "laminar_profile",
            "save_field", "load_field", "read_cans", "write_cans", "tile_field", "regrid_z"]
 
@@ -744,9 +751,10 @@ SWEEP_PASSES: int = 1
 # a stored spectrum-sized array: 2 B/pt less in float32. None = auto: as RHS_IN_PLACE (timed together)
 INV_ON_THE_FLY: bool | None = None
 # the state's u, v, w, p (and the in-place RHS) as views of one allocation (Channel.__init__):
-# 6 MiB less padding on the paper grid at B = 1 (fp32), by the caching allocator's rounding;
-# off until timed on the GPU (the 'arena' bench variants)
-FIELD_ARENA: bool = False
+# 6 MiB less padding on the paper grid at B = 1 (fp32), by the caching allocator's rounding.
+# None = auto: on for big flows on CUDA (H100, session 10: paper fp32 B=1 1.939 ms/step and 59.2
+# B/pt against 1.935 and 60.2 off, one call), off elsewhere (small fields are not padded so)
+FIELD_ARENA: bool | None = None
 # zmatmul with B > 1 flows as B GEMMs of one flow each instead of one batched GEMM: session 8's
 # candidate for the vectorised batch's per-flow loss on the paper grid (the 'sweep+loop' bench
 # variant; untimed). Since session 9 big flows are stepped one at a time (flow_chunk), which
@@ -890,8 +898,9 @@ class Channel:
         # k zeroed fields of b flows; with FIELD_ARENA views of one allocation. The caching allocator
         # rounds a segment of > 10 MiB up to 2 MiB; a paper-grid fp32 field is 25 MiB, so separate
         # fields each hold 1 MiB of padding (0.16 B/pt at B = 1)
+        arena = big if FIELD_ARENA is None else FIELD_ARENA
         def fields(k, b):
-            if FIELD_ARENA:
+            if arena:
                 return torch.zeros((k, b) + shape[1:], device=self.device, dtype=dtype).unbind(0)
             return tuple(torch.zeros((b,) + shape[1:], device=self.device, dtype=dtype) for _ in range(k))
         self.u, self.v, self.w, self.p = fields(4, batch)

@@ -92,12 +92,16 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
     # INV_ON_THE_FLY, which session 9's call-1 rows sweep, sweep+c1/c2/c4 ran without
     "s8+vec": (True, True, "eig", "sweep"), "sweep+vec": (True, True, "eig", "sweep"),
     "arena": (True, True, "auto", "auto"), "arena+ws": (True, True, "auto", "auto"),  # the defaults + FIELD_ARENA
+    # session 9's defaults: separate field allocations, PyTorch's 32 MiB cuBLAS workspaces (:4096:8 is
+    # its Hopper default size); since session 10 the solver sets :16:8 and big flows take FIELD_ARENA
+    "s9": (True, True, "auto", "auto"), "dense+vec": (True, True, "eig", "dense"),
 }
 # flows per slab (Config.flow_chunk) of the '+cN' variants; '+vec' rows take the whole batch, others auto
 CHUNKS = {v: int(v.rsplit("+c", 1)[1]) for v in VARIANTS if v.rsplit("+c", 1)[-1].isdigit()}
 # environment of a variant's row (read by CUDA libraries at their first use: set in the isolated
 # row's process before it starts, and by configure for rows run in this process)
 ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in VARIANTS if "+ws" in v}
+ENVS["s9"] = {"CUBLAS_WORKSPACE_CONFIG": ":4096:8"}
 # inductor options of the variants that differ only in how the passes are compiled
 OPTIONS = {"bigfuse": {"max_fusion_size": 512}, "dense+bigfuse": {"max_fusion_size": 512},
            "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
@@ -137,6 +141,7 @@ for _v in ("inplace+fly", "inplace+fly+c1", "dense+inplace+fly", "dense+inplace+
     SWITCHES[_v] = {"INV_ON_THE_FLY": True, "RHS_IN_PLACE": True}
 SWITCHES["s8+vec"] = {"INV_ON_THE_FLY": False, "RHS_IN_PLACE": False}
 SWITCHES["arena"] = SWITCHES["arena+ws"] = {"FIELD_ARENA": True}
+SWITCHES["s9"] = {"FIELD_ARENA": False}
 
 
 def configure(variant):

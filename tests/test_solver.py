@@ -275,15 +275,31 @@ def test_flow_chunk_slabs_equal_the_whole_batch(monkeypatch, cn, comp, in_place)
 
 
 def test_auto_choices_for_big_flows():
-    """flow_chunk = 0, RHS_IN_PLACE = INV_ON_THE_FLY = None: one flow at a time, the RHS in
-    place and the inverse eigenvalues on the fly only for flows of >= BIG_FLOW_POINTS on CUDA;
-    a CPU channel keeps the vectorised batch and the stored inverse."""
+    """flow_chunk = 0, RHS_IN_PLACE = INV_ON_THE_FLY = FIELD_ARENA = None: one flow at a time,
+    the RHS in place, the inverse eigenvalues on the fly and the fields in one allocation only
+    for flows of >= BIG_FLOW_POINTS on CUDA; a CPU channel keeps the vectorised batch, the
+    stored inverse and separate fields."""
     paper, mfu = S.Config.preset("paper"), S.Config.preset("mfu")
     assert S.big_flow(paper, "cuda") and not S.big_flow(mfu, "cuda") and not S.big_flow(paper, "cpu")
     f = S.Channel(small(), batch=3)
-    assert S.RHS_IN_PLACE is None and S.INV_ON_THE_FLY is None and S.Config().flow_chunk == 0
+    assert S.RHS_IN_PLACE is None and S.INV_ON_THE_FLY is None and S.FIELD_ARENA is None
+    assert S.Config().flow_chunk == 0
     assert f.chunk == 3 and not f.rhs_in_place and not f.poisson.on_the_fly
+    assert len({a.untyped_storage().data_ptr() for a in (f.u, f.v, f.w, f.p)}) == 4   # no arena
     assert S.Channel(small(flow_chunk=5), batch=3).chunk == 3
+
+
+def test_solver_sets_small_cublas_workspaces_unless_the_user_did():
+    """Importing solver sets CUBLAS_WORKSPACE_CONFIG=:16:8 (5 B/pt less on the paper grid, timed
+    on the GPU), and leaves a value the user set alone."""
+    code = "import os, solver; print(os.environ['CUBLAS_WORKSPACE_CONFIG'])"
+    env = {k: v for k, v in os.environ.items() if k != "CUBLAS_WORKSPACE_CONFIG"}
+    for preset, want in ((None, ":16:8"), (":4096:8", ":4096:8")):
+        e = env if preset is None else {**env, "CUBLAS_WORKSPACE_CONFIG": preset}
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=e,
+                             cwd=ROOT, timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.strip() == want
 
 
 def test_field_arena_views_one_allocation(monkeypatch):
