@@ -739,7 +739,8 @@ BIG_FLOW_POINTS: int = 2 ** 22
 # the new right-hand sides written over the previous ones (rk_predictor's in_place): fewer live
 # bytes. None = auto: on for big flows on CUDA (H100, session 9, with INV_ON_THE_FLY: paper fp32 B=1
 # 1.851 ms/step and 60.2 B/pt against 1.865 and 62.4 off; fp64 3.304 against 3.419), off elsewhere
-# (mfu fp32 B=128 with both: 18.049 against 15.550 ms/step; which one costs it is unmeasured)
+# (mfu fp32 B=128 with both: 18.049 against 15.550 ms/step; session 10: RHS_IN_PLACE alone 16.210
+# against 15.556, INV_ON_THE_FLY alone 15.499, within noise of the default, so left as it is)
 RHS_IN_PLACE: bool | None = None
 # the dense CN GEMMs write u* into the state's u, v, w (dead until the correction rewrites them)
 # instead of new buffers: 3 fields fewer live through the Poisson phase (untimed on the GPU)
