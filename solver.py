@@ -749,7 +749,8 @@ CN_IN_STATE: bool = True
 # kernels (2: no register pressure, twice the traffic; the 'sweep2' bench variants; untimed)
 SWEEP_PASSES: int = 1
 # the eig Poisson's 1/(lam_k + lxy) computed in its (compiled) division kernel instead of read from
-# a stored spectrum-sized array: 2 B/pt less in float32. None = auto: as RHS_IN_PLACE (timed together)
+# a stored spectrum-sized array: 2 B/pt less in float32. None = auto: as RHS_IN_PLACE (timed together
+# on the paper grid in session 9; alone on the mfu in session 10, see RHS_IN_PLACE)
 INV_ON_THE_FLY: bool | None = None
 # the state's u, v, w, p (and the in-place RHS) as views of one allocation (Channel.__init__):
 # 6 MiB less padding on the paper grid at B = 1 (fp32), by the caching allocator's rounding.
@@ -807,6 +808,7 @@ class Channel:
         self.cfg, self.B = cfg, batch
         self.device, self.dtype = torch.device(device), dtype
         big = big_flow(cfg, self.device)
+        by_size = lambda switch: big if switch is None else switch   # a module switch's None: decided by size
         # auto: a big flow one at a time (H100, session 9, paper fp32 B = 24: 43.355 ms/step in
         # slabs of 1 flow, 1.806 a flow, against 1.865 at B = 1 and session 8's vectorised 1.902;
         # slabs of 2: 43.052, but 1.5 B/pt more and kernels of their own to compile; slabs of 4:
@@ -840,7 +842,7 @@ class Channel:
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
             ("sweep" if self.use_compile and not on_cuda else "eig")
         self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
-                               options=sweep_options(cfg), on_the_fly=big if INV_ON_THE_FLY is None else INV_ON_THE_FLY)
+                               options=sweep_options(cfg), on_the_fly=by_size(INV_ON_THE_FLY))
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
         # and the wall-velocity profile g_w = c M b for w
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
@@ -899,7 +901,7 @@ class Channel:
         # k zeroed fields of b flows; with FIELD_ARENA views of one allocation. The caching allocator
         # rounds a segment of > 10 MiB up to 2 MiB; a paper-grid fp32 field is 25 MiB, so separate
         # fields each hold 1 MiB of padding (0.16 B/pt at B = 1)
-        arena = big if FIELD_ARENA is None else FIELD_ARENA
+        arena = by_size(FIELD_ARENA)
         def fields(k, b):
             if arena:
                 return torch.zeros((k, b) + shape[1:], device=self.device, dtype=dtype).unbind(0)
@@ -909,7 +911,7 @@ class Channel:
         # substep does not read them, so they are no part of the state or of a restart):
         # replaced each substep, or buffers overwritten when RHS_IN_PLACE (the module switches
         # are read here, once)
-        self.rhs_in_place = big if RHS_IN_PLACE is None else RHS_IN_PLACE
+        self.rhs_in_place = by_size(RHS_IN_PLACE)
         self.fused_plane_sum, self.cn_in_state = FUSED_PLANE_SUM, CN_IN_STATE
         # (one slab's worth: a slab's RHS is dead once the slab has stepped)
         self._r = fields(3, self.chunk) if self.rhs_in_place else (None, None, None)

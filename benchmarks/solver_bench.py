@@ -98,8 +98,16 @@ VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolso
 }
 # flows per slab (Config.flow_chunk) of the '+cN' variants; '+vec' rows take the whole batch, others auto
 CHUNKS = {v: int(v.rsplit("+c", 1)[1]) for v in VARIANTS if v.rsplit("+c", 1)[-1].isdigit()}
+
+
+def flow_chunk(variant, batch):
+    return batch if variant.endswith("+vec") else CHUNKS.get(variant, 0)
+
+
 # environment of a variant's row (read by CUDA libraries at their first use: set in the isolated
-# row's process before it starts, and by configure for rows run in this process)
+# row's process before it starts, and by configure for rows run in this process). Since session 10
+# importing solver sets :16:8 itself, so the '+ws' rows equal their plain names and 's9' restores
+# PyTorch's own size
 ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in VARIANTS if "+ws" in v}
 ENVS["s9"] = {"CUBLAS_WORKSPACE_CONFIG": ":4096:8"}
 # inductor options of the variants that differ only in how the passes are compiled
@@ -159,7 +167,7 @@ def run(preset, dtype, batch, variant, n=60):
     compile_, graph, poisson, cn = VARIANTS[variant]
     configure(variant)
     cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn,
-                          flow_chunk=batch if variant.endswith("+vec") else CHUNKS.get(variant, 0))
+                          flow_chunk=flow_chunk(variant, batch))
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()
@@ -251,9 +259,10 @@ def main():
     a = ap.parse_args()
     if a.profile:
         configure(os.environ.get("VARIANT", ""))         # a variant's options and switches (z-solves: POISSON, CN)
-        cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "auto"),
-                              cn_solve=os.environ.get("CN", "auto"))
         B = int(os.environ.get("PROFILE_B", "1"))      # batch size of the profiled flows
+        cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "auto"),
+                              cn_solve=os.environ.get("CN", "auto"),
+                              flow_chunk=flow_chunk(os.environ.get("VARIANT", ""), B))
         flow = S.Channel(cfg, batch=B, device="cuda", dtype=torch.float32)
         flow.init_laminar(noise=0.2, vortices=0.2)
         flow.advance(5)
