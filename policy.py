@@ -279,11 +279,13 @@ class GRUController:
         self.prev_action = w.new_zeros(B, py, px)
         self.step = 0
 
-    def act(self, u_d, w_d, noise=None, grad=False):
+    def act(self, u_d, w_d, noise=None, grad=False, override=None):
         """One actuation: (u_d, w_d) (B, Ny, Nx) -> ww (B, Ny, Nx) zero-mean, a (B, Py, Px).
 
         noise (B, Py, Px), optional exploration: a <- clip(a + noise, -1, 1) before smoothing;
         the noisy a is returned and fed back as the next previous action.
+        override (B, Py, Px), optional: taken as a instead of the network's output (the network
+        still runs, so the hidden state advances as it would have).
         grad: keep the autograd graph (default off; MARL trains through net() instead).
         """
         if u_d.shape != (self.batch, *self.grid) or w_d.shape != u_d.shape:
@@ -300,6 +302,8 @@ class GRUController:
             else:
                 a, h = self.net.population_forward(self.params, obs.unflatten(0, (B, -1)), self.hidden)
             a = a.reshape(B, *self.patches)
+            if override is not None:
+                a = override.to(a)
             if noise is not None:
                 a = (a + noise).clamp(-1.0, 1.0)
             self.hidden, self.prev_action = h.reshape(self.hidden.shape), a

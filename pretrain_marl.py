@@ -75,7 +75,8 @@ from torch.serialization import get_unsafe_globals_in_checkpoint
 import policy as P
 import solver as S
 
-FORMAT = "pretrain-marl-v1"
+FORMAT = "pretrain-marl-v2"
+T_START = time.perf_counter()
 DEMO_BANK = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "demo_field.h5")
 
 
@@ -95,66 +96,90 @@ class Args:
     dtype: str = arg("float32", "flow fields and networks: float32 or float64")
     threads: int = arg(1, "CPU torch threads (1 is fastest for these grids on a small shared box; 0 = torch default)")
     seed: int = arg(1, "seed of the networks, exploration noise, replay sampling and bank draws")
-    resume: bool = arg(False, "continue runs/NAME/checkpoint.pt; its settings are kept except --episodes, --device, --threads")
+    resume: bool = arg(False, "continue runs/NAME/checkpoint.pt; its settings are kept except --episodes, "
+                              "--time-budget, --device, --threads")
     allow_pickle: bool = arg(False, "accept a checkpoint holding pickled Python objects (trusted files only)")
-    save_every: typing.Optional[int] = arg(None, "episodes between checkpoints [demo 1, mfu 5]")
-    save_buffer: bool = arg(False, "store the replay buffer in the checkpoint (GBs on mfu); without it a "
-                                   "resumed run refills the buffer and differs from an uninterrupted one")
+    time_budget: float = arg(0.0, "seconds this invocation may train (0 = no limit): it stops at the last episode "
+                                  "boundary that fits, writes its checkpoint and exits 0; --resume goes on")
+    save_every: typing.Optional[int] = arg(None, "episodes between checkpoints [demo 1, mfu 1]")
+    save_buffer: bool = arg(True, "keep the replay buffer in runs/NAME/buffer.pt when an invocation ends (GBs on "
+                                  "mfu, never committed): a resume that finds it continues exactly; one that "
+                                  "does not refills the buffer (a flush, logged)")
+    buffer_flush_every: int = arg(0, "empty the replay buffer every N episodes (0 = never); updates pause until it "
+                                     "holds --learning-starts again. A run resumed at a flush boundary without "
+                                     "buffer.pt equals an uninterrupted one")
     eval_every: typing.Optional[int] = arg(None, "episodes between noise-free evaluation episodes, 0 = only at "
-                                                 "the end [demo 0, mfu 25]")
+                                                 "the end [demo 0, mfu 10]")
     # --- environments ----------------------------------------------------------------------------
-    bank: str = arg("", "HDF5 of turbulent fields from solver.py (B0 members) that episodes start from; '' = "
-                        "data/demo_field.h5 on the demo grid, else spin one up from the laminar trip (slow)")
+    bank: str = arg("", "HDF5 of turbulent fields (solver.py's, or save_bank's compact fp16) that episodes start "
+                        "from; '' = data/demo_field.h5 (demo), data/mfu_bank.h5 (mfu) if present, else a spin-up "
+                        "from the laminar trip kept as runs/NAME/bank.h5")
     spinup_time: typing.Optional[float] = arg(None, "time units of the fallback spin-up [demo 20 (still "
                                                     "transitional), mfu 300]")
-    bank_members: typing.Optional[int] = arg(None, "members of the fallback bank [demo 1, mfu 32]")
+    bank_members: typing.Optional[int] = arg(None, "members kept in the fallback bank [demo 1, mfu 8]")
     envs: typing.Optional[int] = arg(None, "flows advanced together in the solver's batch [demo 2, mfu 32]")
-    episodes: typing.Optional[int] = arg(None, "training episodes [demo 2, mfu 625: 625 x 32 x 90 = 1.8M "
-                                               "actuations = 765k time units, the companion work's total]")
-    episode_actuations: typing.Optional[int] = arg(None, "actuations per episode [demo 6, mfu 90 = 38 time units]")
+    episodes: typing.Optional[int] = arg(None, "training episodes [demo 2, mfu 35: 35 x 32 x 180 = 201,600 env-"
+                                               "actuations, the reference's ~194k of its deployed checkpoint]")
+    episode_actuations: typing.Optional[int] = arg(None, "actuations per episode [demo 6, mfu 180 = 76.5 time "
+                                                         "units; the reference ran 1,800 on one flow]")
     steps_per_actuation: typing.Optional[int] = arg(None, "solver steps per actuation [demo 10, mfu 50 "
                                                           "(the paper's dt+ ~ 5)]")
     reward: str = arg("drag", "drag: c(1 - dpdx/dpdx0); net_saving: c(1 - (P_p + W_w/H)/P_p0)")
+    reward_at: str = arg("end", "end: dp/dx (and W_w) of the interval's last step, as the reference reads them; "
+                                "mean: their mean over the interval")
     reward_scale: float = arg(10.0, "c, the reward scale (reference: 10)")
-    dpdx0: float = arg(0.0, "non-actuated mean dp/dx (negative); 0 = measure it at start-up")
-    baseline_actuations: typing.Optional[int] = arg(None, "actuation intervals of the uncontrolled run "
-                                                          "that measures dpdx0 [demo 4, mfu 20]")
+    dpdx0: float = arg(0.0, "non-actuated mean dp/dx (negative); 0 = measure it at start-up (the reference "
+                            "fixes -0.0038)")
+    baseline_actuations: typing.Optional[int] = arg(None, "actuation intervals of the uncontrolled run of all "
+                                                          "envs that measures dpdx0 [demo 4, mfu 40]")
     reset_every: int = arg(16, "zero the GRU hidden state every K actuations, as at evaluation (0 = never)")
-    # --- learning --------------------------------------------------------------------------------
+    # --- learning (defaults: the reference's drl/config_gru_refined.yaml) ---------------------------
     gamma: float = arg(0.98, "discount per actuation")
-    tau: float = arg(0.005, "Polyak rate of the target networks")
-    actor_lr: float = arg(1e-4, "Adam step size of the actor")
+    tau: float = arg(0.002, "Polyak rate of the target networks")
+    actor_lr: float = arg(3e-5, "Adam step size of the actor")
     critic_lr: float = arg(5e-4, "Adam step size of the critic(s)")
     grad_clip: float = arg(0.5, "gradient-norm clip of actor and critic")
-    batch_size: typing.Optional[int] = arg(None, "windows per gradient step [demo 4, mfu 32]")
+    batch_size: typing.Optional[int] = arg(None, "windows per gradient step [demo 4, mfu 128]")
     seq_len: typing.Optional[int] = arg(None, "L, actuations per window that carry losses [demo 4, mfu 16]")
     burn_in: typing.Optional[int] = arg(None, "K, actuations that only refresh the stored GRU state [demo 2, mfu 4]")
-    updates_per_actuation: typing.Optional[float] = arg(None, "G, gradient steps per actuation of all envs "
-                                                              "(fractions accumulate) [demo 1, mfu 2]")
-    learning_starts: typing.Optional[int] = arg(None, "windows in the buffer before updates begin [demo 2, mfu 192]")
-    buffer_size: typing.Optional[int] = arg(None, "replay capacity in windows [demo 2000, mfu 5000 = ~4 GB on mfu]")
+    updates_per_env_actuation: typing.Optional[float] = arg(
+        None, "gradient steps per actuation of one env; B envs earn B times as many per batch actuation "
+              "(fractions accumulate) [demo 0.5, mfu 0.1 = the reference's 2 every 20 actuations]")
+    learning_starts: typing.Optional[int] = arg(None, "env-actuations of loss rows in the buffer before updates "
+                                                      "begin, and again after a flush [demo 8, mfu 1800]")
+    random_actuations: typing.Optional[int] = arg(None, "env-actuations of uniform random actions at the start "
+                                                        "(whole batch actuations) [demo 4, mfu 1800]")
+    buffer_size: typing.Optional[int] = arg(None, "replay capacity in windows [demo 2000, mfu 1688 = 15 reference "
+                                                  "episodes of 1,800 actuations / L; ~1.2 GB on mfu]")
     twin_q: bool = arg(False, "TD3 clipped double Q (two critics)")
     target_noise: float = arg(0.0, "TD3 target-policy smoothing std (0 = off)")
     critic_channels: str = arg("32,64,32", "critic conv channels (multiples of 4)")
     critic_mlp: str = arg("256,128", "critic MLP widths")
     critic_pool: str = arg("flatten", "flatten (reference) or mean (shift-invariant)")
-    noise_start: float = arg(0.3, "exploration std on the raw action at the first episode")
-    noise_end: float = arg(0.05, "exploration std at the end of the decay")
-    noise_decay_episodes: typing.Optional[int] = arg(None, "episodes of the linear decay [= episodes]")
-    lambda_t: float = arg(0.025, "weight of the temporal penalty <(Delta_t a)^2>")
-    lambda_s: float = arg(0.05, "weight of the spatial penalty <(Delta_x a)^2 + (Delta_y a)^2>")
-    lambda_0: float = arg(2.0, "weight of the mean penalty <abar^2>")
-    lambda_e: float = arg(0.1, "weight of the energy penalty <a^2>")
+    learner_precision: str = arg("tf32", "learner matmuls: fp32 (exact) or tf32 (CUDA only, the solver untouched: "
+                                         "switched on around the updates alone); CPU runs are fp32")
+    noise_start: float = arg(0.15, "exploration std on the raw action at the start")
+    noise_end: float = arg(0.01, "exploration std at the end of the decay")
+    noise_decay_actuations: typing.Optional[int] = arg(
+        None, "env-actuations of the exponential decay start -> end [demo: the whole run, mfu 270000 = the "
+              "reference's 150 episodes of 1,800]")
+    lambda_t: float = arg(0.3, "weight of the temporal penalty <(Delta_t a)^2> (reference 0.3; not the ES weights)")
+    lambda_s: float = arg(0.25, "weight of the spatial penalty <(Delta_x a)^2 + (Delta_y a)^2> (reference 0.25)")
+    lambda_0: float = arg(2.0, "weight of the mean penalty <abar^2> (reference 2.0)")
+    lambda_e: float = arg(0.3, "weight of the energy penalty <a^2> (reference 0.3)")
 
 
 PRESET_DEFAULTS = {
     "demo": dict(envs=2, episodes=2, episode_actuations=6, steps_per_actuation=10, seq_len=4, burn_in=2,
-                 batch_size=4, updates_per_actuation=1.0, learning_starts=2, buffer_size=2000,
-                 spinup_time=20.0, bank_members=1, baseline_actuations=4, eval_every=0, save_every=1),
-    "mfu": dict(envs=32, episodes=625, episode_actuations=90, steps_per_actuation=50, seq_len=16, burn_in=4,
-                batch_size=32, updates_per_actuation=2.0, learning_starts=192, buffer_size=5000,
-                spinup_time=300.0, bank_members=32, baseline_actuations=20, eval_every=25, save_every=5),
+                 batch_size=4, updates_per_env_actuation=0.5, learning_starts=8, random_actuations=4,
+                 buffer_size=2000, spinup_time=20.0, bank_members=1, baseline_actuations=4, eval_every=0,
+                 save_every=1),
+    "mfu": dict(envs=32, episodes=35, episode_actuations=180, steps_per_actuation=50, seq_len=16, burn_in=4,
+                batch_size=128, updates_per_env_actuation=0.1, learning_starts=1800, random_actuations=1800,
+                buffer_size=1688, noise_decay_actuations=270000, spinup_time=300.0, bank_members=8,
+                baseline_actuations=40, eval_every=10, save_every=1),
 }
+MFU_BANK = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "mfu_bank.h5")
 
 
 class ConfigError(ValueError):
@@ -216,24 +241,25 @@ def resolve(args, device):
     for k, v in PRESET_DEFAULTS[args.preset].items():
         if getattr(args, k) is None:
             setattr(args, k, v)
-    if args.noise_decay_episodes is None:
-        args.noise_decay_episodes = args.episodes
+    if args.noise_decay_actuations is None:
+        args.noise_decay_actuations = args.episodes * args.envs * args.episode_actuations
     if not args.run_name:
         args.run_name = f"{args.preset}__marl__{args.seed}__{int(time.time())}"
     positive = ("actor_lr", "critic_lr", "tau", "grad_clip", "envs", "episodes", "episode_actuations",
                 "steps_per_actuation", "batch_size", "seq_len", "buffer_size", "reward_scale", "bank_members",
-                "baseline_actuations", "save_every", "updates_per_actuation")
+                "baseline_actuations", "save_every", "updates_per_env_actuation")
     for k in positive:
         if not getattr(args, k) > 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be positive (got {getattr(args, k)})")
     for k in ("burn_in", "reset_every", "learning_starts", "eval_every", "noise_start", "noise_end",
-              "target_noise", "lambda_t", "lambda_s", "lambda_0", "lambda_e", "spinup_time", "noise_decay_episodes"):
+              "target_noise", "lambda_t", "lambda_s", "lambda_0", "lambda_e", "spinup_time", "noise_decay_actuations",
+              "random_actuations", "time_budget", "buffer_flush_every"):
         if getattr(args, k) < 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 (got {getattr(args, k)})")
     if not (0 <= args.gamma < 1 and args.tau <= 1):
         raise ConfigError(f"need 0 <= gamma < 1 and 0 < tau <= 1 (got {args.gamma}, {args.tau})")
-    for k, options in dict(reward=("drag", "net_saving"), dtype=("float32", "float64"),
-                           critic_pool=("flatten", "mean")).items():
+    for k, options in dict(reward=("drag", "net_saving"), dtype=("float32", "float64"), reward_at=("end", "mean"),
+                           critic_pool=("flatten", "mean"), learner_precision=("fp32", "tf32")).items():
         if getattr(args, k) not in options:
             raise ConfigError(f"--{k.replace('_', '-')} {getattr(args, k)!r}: choose {' or '.join(options)}")
     if args.dpdx0 > 0:
@@ -252,11 +278,21 @@ def resolve(args, device):
     if args.critic_pool == "flatten" and (cfg.ny % f or cfg.nx % f):
         raise ConfigError(f"grid {cfg.ny}x{cfg.nx} is not divisible by {f}, as {len(chans)} critic poolings "
                           "with --critic-pool flatten need")
-    if not args.bank and args.preset == "demo" and not args.solver and os.path.isfile(DEMO_BANK):
-        args.bank = DEMO_BANK   # the shipped turbulent demo field (t = 300 of an uncontrolled run)
     if args.bank and not os.path.isfile(args.bank):
         raise ConfigError(f"bank file not found: {args.bank}")
     return cfg
+
+
+def bank_path(args):
+    """The bank this run starts its episodes from: --bank; else the shipped bank of the preset's own
+    grid (kept out of args so a checkpoint resumes on a machine with another checkout path); else
+    the fallback spin-up's runs/NAME/bank.h5."""
+    if args.bank:
+        return args.bank
+    shipped = dict(demo=DEMO_BANK, mfu=MFU_BANK)[args.preset]
+    if not args.solver and os.path.isfile(shipped):
+        return shipped
+    return os.path.join(args.runs_dir, args.run_name, "bank.h5")
 
 
 def int_list(s, name):
@@ -394,7 +430,7 @@ class SequenceBuffer:
         return {k: v[idx.to(v.device)] for k, v in self.data.items()}
 
     def state_dict(self):
-        data = None if self.data is None else {k: v[:self.size].cpu() for k, v in self.data.items()}
+        data = None if self.data is None else {k: v[:self.size].cpu().clone() for k, v in self.data.items()}
         return dict(ptr=self.ptr, size=self.size, data=data)
 
     def load_state_dict(self, s, device):
@@ -516,6 +552,23 @@ class Learner:
         for targ, src in ((self.actor_targ, self.actor), (self.critic_targ, self.critic)):
             torch._foreach_lerp_(list(targ.parameters()), list(src.parameters()), self.args.tau)
 
+    def precision(self):
+        """TF32 matmuls for the updates alone (--learner-precision tf32, CUDA): the flag is global,
+        so it is switched back before the solver runs again (its GEMMs stay full fp32)."""
+        import contextlib
+        if self.args.learner_precision != "tf32" or next(self.actor.parameters()).device.type != "cuda":
+            return contextlib.nullcontext()
+
+        @contextlib.contextmanager
+        def tf32():
+            old = torch.backends.cuda.matmul.allow_tf32
+            torch.backends.cuda.matmul.allow_tf32 = True
+            try:
+                yield
+            finally:
+                torch.backends.cuda.matmul.allow_tf32 = old
+        return tf32()
+
     def update(self, batch):
         info = self.critic_step(batch)
         info.update(self.actor_step(batch))
@@ -534,29 +587,77 @@ class Learner:
 # -------------------------------------------------------------------------------------------------
 # Environments: the bank of initial fields, resets, rewards
 # -------------------------------------------------------------------------------------------------
-def spin_up_bank(cfg, args, device, dtype, path):
+def spin_up_bank(flow, args, path):
+    """The fallback bank: the run's own B flows (no second compilation on a GPU) spun up from the
+    laminar trip; the first --bank-members are kept, compact, at `path`."""
     from tqdm import tqdm
-    flow = S.Channel(cfg, batch=args.bank_members, device=device, dtype=dtype)
+    cfg = flow.cfg
     flow.init_laminar(noise=0.3, vortices=0.3, seed=args.seed)
     flow.record = False
     n = int(round(args.spinup_time / cfg.dt))
-    print(f"no --bank: spinning up {args.bank_members} flow(s) from the laminar trip for "
-          f"{args.spinup_time:g} time units ({n} steps); the bank is kept as {path}")
-    for done in tqdm(range(0, n, 200), desc="spin-up", unit="x200 steps"):
-        flow.advance(min(200, n - done))
+    print(f"no bank: spinning up {flow.B} flow(s) from the laminar trip for {args.spinup_time:g} time units "
+          f"({n} steps); {min(args.bank_members, flow.B)} kept as {path}")
+    for done in tqdm(range(0, n, 500), desc="spin-up", unit="x500 steps"):
+        flow.advance(min(500, n - done))
+    flow.record = True
     if not bool(flow.healthy.all()):
         raise ConfigError("the bank spin-up became unstable (NaN or CFL); try a longer or finer grid")
-    S.save_field(path, flow)
+    keep = list(range(min(args.bank_members, flow.B)))
+    save_bank(path, {k: getattr(flow, k)[keep] for k in "uvw"}, cfg, dict(time=flow.t, seed=args.seed))
+
+
+def save_bank(path, fields, cfg, attrs=None):
+    """A compact bank: u, v, w (B0, Nz, Ny, Nx) as float16, gzip with byte shuffle (~14 MB for 8 mfu
+    members), no pressure; load_bank projects it back to a divergence-free float64 state."""
+    import h5py
+    tmp = path + ".tmp"
+    with h5py.File(tmp, "w") as h:
+        for k in "uvw":
+            a = fields[k].detach().cpu().numpy().astype(np.float16)
+            h.create_dataset(k, data=a, compression="gzip", compression_opts=4, shuffle=True,
+                             chunks=(1, *a.shape[1:]))
+        h.attrs["config"] = json.dumps(dataclasses.asdict(cfg))
+        h.attrs["layout"] = "compact bank: u, v, w float16 (B0, Nz, Ny, Nx) as solver.save_field; no p"
+        for k, v in (attrs or {}).items():
+            h.attrs[k] = v
+    os.replace(tmp, path)
+
+
+def file_sha256(path):
+    import hashlib
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def load_bank(path, cfg, device, dtype):
-    f = S.load_field(path)
+    """Bank members {u, v, w, p} (B0, Nz, Ny, Nx) on `device`. A compact bank (no p) is projected
+    on the CPU in float64 first: float16 rounding leaves a divergence of ~1e-3/dx, which the
+    projection removes; p starts at zero (the first substep's projection then carries the whole
+    pressure, as in a non-incremental step)."""
+    import h5py
+    try:
+        with h5py.File(path, "r") as h:
+            compact = "p" not in h
+            conf = json.loads(h.attrs["config"])
+    except (OSError, KeyError, ValueError) as e:
+        raise ConfigError(f"cannot read bank {path}: {e}") from None
+    if compact:
+        with h5py.File(path, "r") as h:
+            f = {k: np.asarray(h[k]).astype(np.float64) for k in "uvw"}
+    else:
+        f = S.load_field(path)
     want = (cfg.nz, cfg.ny, cfg.nx)
     if f["u"].shape[1:] != want:
         raise ConfigError(f"bank {path} holds (nz, ny, nx) = {f['u'].shape[1:]} fields; this run's grid is {want}")
     for k in ("lx", "ly", "gr", "re_b"):
-        if k in f["config"] and not math.isclose(f["config"][k], getattr(cfg, k), rel_tol=1e-6):
-            raise ConfigError(f"bank {path} has {k}={f['config'][k]}, this run {getattr(cfg, k)}")
+        if k in conf and not math.isclose(conf[k], getattr(cfg, k), rel_tol=1e-6):
+            raise ConfigError(f"bank {path} has {k}={conf[k]}, this run {getattr(cfg, k)}")
+    if compact:
+        B0 = f["u"].shape[0]
+        cpu = S.Channel(dataclasses.replace(cfg, compile=False), batch=B0, device="cpu", dtype=torch.float64)
+        cpu.load_state(dict(p=np.zeros_like(f["u"]), **f))
+        cpu.project()
+        f = {k: getattr(cpu, k) for k in "uvwp"}
     return {k: torch.as_tensor(f[k]).to(device, dtype) for k in "uvwp"}
 
 
@@ -575,8 +676,11 @@ def reset_envs(flow, bank, rng, which=None):
     flow.refresh()   # the solver caches U_b of its state: re-measure it after the direct writes
 
 
-def interval_metrics(log, dpdx0, lz):
-    """Drag reduction and net saving per flow (B,) over one actuation interval's solver steps."""
+def interval_metrics(log, dpdx0, lz, at="mean"):
+    """Drag reduction and net saving per flow (B,) of one actuation interval: the mean over its
+    solver steps (at='mean') or its last step's values (at='end', the reference's reward)."""
+    if at == "end":
+        log = {k: v[-1:] for k, v in log.items()}
     pump = -(log["dpdx"] * log["u_bulk"]).mean(0)
     dr = 1 - log["dpdx"].mean(0) / dpdx0
     ns = 1 - (pump + log["wall_power"].mean(0) / lz) / (-dpdx0)   # P_p0 = -dpdx0 U_b, U_b = 1
@@ -601,8 +705,11 @@ def measure_dpdx0(flow, bank, rng, args):
 
 def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None, buffer=None, state=None,
                 bar=None):
-    """One episode of every flow. With a learner: exploration noise, windows into the buffer and
-    G gradient steps per actuation. Returns per-episode metrics."""
+    """One episode of every flow. With a learner: exploration (uniform random actions for the first
+    --random-actuations env-actuations of the run, then Gaussian noise), windows into the buffer and
+    --updates-per-env-actuation x B gradient steps per batch actuation once the buffer holds
+    --learning-starts. Returns per-episode metrics; the DR logged is the interval mean, whatever
+    the reward reads."""
     E, B = args.episode_actuations, flow.B
     reset_envs(flow, bank, rng)
     ctrl.reset()
@@ -611,14 +718,29 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
     alive = torch.ones(B, dtype=torch.bool)
     dr_sum, ns_sum, ret, n_ok, infos = torch.zeros(B), torch.zeros(B), torch.zeros(B), torch.zeros(B), []
     t_env = t_upd = 0.0
+    n_random = 0
     for t in range(E):
         t0 = time.perf_counter()
         hidden = ctrl.hidden
-        noise = None if learner is None else noise_std * torch.randn(
-            ctrl.prev_action.shape, device=uw.device, dtype=ctrl.prev_action.dtype)
-        _, a, log = P.actuate(flow, ctrl, args.steps_per_actuation, noise=noise)
+        noise = override = None
+        if learner is not None:
+            shape, kw = ctrl.prev_action.shape, dict(device=uw.device, dtype=ctrl.prev_action.dtype)
+            if state["env_actuations"] < args.random_actuations:
+                override = 2 * torch.rand(shape, **kw) - 1
+                n_random += B
+            else:
+                noise = noise_std * torch.randn(shape, **kw)
+        u_d, w_d = flow.detection_plane()
+        ww, a = ctrl.act(u_d, w_d, noise=noise, override=override)
+        flow.set_wall_velocity(ww)
+        flow.advance(args.steps_per_actuation)
+        log = flow.pop_log()
         dr, ns = (x.cpu().float() for x in interval_metrics(log, dpdx0, flow.cfg.lz))
-        r = args.reward_scale * (dr if args.reward == "drag" else ns)
+        if args.reward_at == "end":
+            dr_r, ns_r = (x.cpu().float() for x in interval_metrics(log, dpdx0, flow.cfg.lz, "end"))
+        else:
+            dr_r, ns_r = dr, ns
+        r = args.reward_scale * (dr_r if args.reward == "drag" else ns_r)
         bad = ~flow.healthy.cpu() & alive
         ok = alive & ~bad
         dr_sum += torch.where(ok, dr, 0)
@@ -635,15 +757,17 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
         t_env += time.perf_counter() - t0
         if learner:
             t0 = time.perf_counter()
+            state["env_actuations"] += B
             rec.record(t, hidden, a, r.to(uw.device), uw)
             for win in rec.ready(t + 1):
                 buffer.push(win)
-            if buffer.size >= max(1, args.learning_starts):
-                state["credit"] += args.updates_per_actuation
-                while state["credit"] >= 1:
-                    infos.append(learner.update(buffer.sample(args.batch_size)))
-                    state["credit"] -= 1
-                    state["updates"] += 1
+            if buffer.size * args.seq_len >= args.learning_starts:
+                state["credit"] += args.updates_per_env_actuation * B
+                with learner.precision():
+                    while state["credit"] >= 1:
+                        infos.append(learner.update(buffer.sample(args.batch_size)))
+                        state["credit"] -= 1
+                        state["updates"] += 1
             t_upd += time.perf_counter() - t0
         if bar is not None:
             bar.update(1)
@@ -652,7 +776,7 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
     out = dict(ret=float(ret[live].mean()) if live.any() else float("nan"),
                dr=float((dr_sum / n)[live].mean()) if live.any() else float("nan"),
                net_saving=float((ns_sum / n)[live].mean()) if live.any() else float("nan"),
-               unstable=int((~alive).sum()), t_env=t_env, t_upd=t_upd, n_updates=len(infos))
+               unstable=int((~alive).sum()), t_env=t_env, t_upd=t_upd, n_updates=len(infos), random=n_random)
     for k in (infos[0] if infos else {}):
         out[k] = torch.stack([i[k] for i in infos]).double().mean().item()
     return out
@@ -675,15 +799,49 @@ def set_rng_state(s, rng):
     random.setstate((s["python"][0], tuple(s["python"][1]), s["python"][2]))
 
 
-def save_checkpoint(path, args, state, learner, buffer, rng):
-    ckpt = dict(format=FORMAT, args=asdict(args), state=state, learner=learner.state_dict(), rng=rng_state(rng),
-                buffer=buffer.state_dict() if args.save_buffer else None)
+def _atomic_save(obj, path):
     tmp = path + ".tmp"
     with open(tmp, "wb") as f:
-        torch.save(ckpt, f)
+        torch.save(obj, f)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def save_checkpoint(path, args, state, learner, rng):
+    """Everything but the replay buffer (a few MB on mfu: small enough to commit)."""
+    _atomic_save(dict(format=FORMAT, args=asdict(args), state=state, learner=learner.state_dict(),
+                      rng=rng_state(rng)), path)
+
+
+def buffer_stamp(args, state):
+    return dict(run=args.run_name, episode=state["episode"], updates=state["updates"],
+                env_actuations=state["env_actuations"])
+
+
+def save_buffer(path, buffer, stamp):
+    _atomic_save(dict(format=FORMAT + "-buffer", stamp=stamp, buffer=buffer.state_dict()), path)
+
+
+def load_buffer(path, buffer, stamp, device):
+    """Fill `buffer` from `path` if it was written at exactly this point of this run; else False."""
+    if not os.path.isfile(path):
+        return False
+    try:
+        b = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:
+        print(f"note: {path} is unreadable; the buffer refills")
+        return False
+    if not isinstance(b, dict) or b.get("format") != FORMAT + "-buffer" or b.get("stamp") != stamp:
+        print(f"note: {path} was written at another point ({b.get('stamp') if isinstance(b, dict) else '?'}); "
+              "the buffer refills")
+        return False
+    buffer.load_state_dict(b["buffer"], device)
+    return True
+
+
+def flush_due(args, episode):
+    return bool(args.buffer_flush_every) and episode % args.buffer_flush_every == 0
 
 
 def load_checkpoint(path, allow_pickle=False):
@@ -754,6 +912,7 @@ def setup(argv):
         except TypeError as e:
             raise ConfigError(f"checkpoint settings do not fit this version of pretrain_marl.py ({e})") from None
         args.resume, args.device, args.threads, args.runs_dir = True, cli.device, cli.threads, cli.runs_dir
+        args.time_budget = cli.time_budget
         if cli.episodes is not None:
             if cli.episodes < ckpt["state"]["episode"]:
                 raise ConfigError(f"--episodes {cli.episodes} < {ckpt['state']['episode']} already done")
@@ -782,32 +941,43 @@ def train(args, cfg, device, ckpt):
           f"patches, {B} envs, device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
 
     # --- environments: the bank of initial fields and B flows in one batch ---
-    if not args.bank:
-        args.bank = os.path.join(run_dir, "bank.h5")
-        if os.path.isfile(args.bank):   # an earlier start of this run spun it up already
-            print(f"no --bank: reusing {args.bank}")
-        else:
-            spin_up_bank(cfg, args, device, dtype, args.bank)
-    bank = load_bank(args.bank, cfg, device, dtype)
-    if bank["u"].shape[0] < B:
-        print(f"note: bank has {bank['u'].shape[0]} member(s) for {B} envs: shifted replicas are reused")
     flow = S.Channel(cfg, batch=B, device=device, dtype=dtype)
+    bpath = bank_path(args)
+    if not os.path.isfile(bpath):
+        spin_up_bank(flow, args, bpath)
+    bank = load_bank(bpath, cfg, device, dtype)
+    print(f"bank {bpath}: {bank['u'].shape[0]} member(s) for {B} envs, each episode start rolled by a random "
+          "whole number of cells in x and y")
 
     # --- learner, buffer, controller; state that a checkpoint carries ---
     learner = Learner(args, grid, device, dtype)
     buffer = SequenceBuffer(args.buffer_size)
     ctrl = P.GRUController(learner.actor, B, grid, reset_every=args.reset_every)
-    state = dict(episode=0, updates=0, credit=0.0, dpdx0=args.dpdx0, best_eval_dr=-math.inf, history=[])
+    ckpt_path, buf_path = os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "buffer.pt")
+    sha = file_sha256(bpath)
+    state = dict(episode=0, updates=0, credit=0.0, env_actuations=0, dpdx0=args.dpdx0, best_eval_dr=-math.inf,
+                 bank_sha256=sha, history=[])
     if ckpt:
         learner.load_state_dict(ckpt["learner"])
         state = ckpt["state"]
-        if ckpt["buffer"] is not None:
-            buffer.load_state_dict(ckpt["buffer"], device)
         set_rng_state(ckpt["rng"], rng)
-        print(f"resumed at episode {state['episode']} ({state['updates']} updates, {buffer.size} buffered windows)")
+        if state["bank_sha256"] != sha:
+            raise ConfigError(f"bank {bpath} is not the one this run started from (sha256 {sha[:12]} != "
+                              f"{state['bank_sha256'][:12]})")
+        stamp = buffer_stamp(args, state)
+        if load_buffer(buf_path, buffer, stamp, device):
+            how = f"its replay buffer from {buf_path} ({buffer.size} windows)"
+        elif flush_due(args, state["episode"]):
+            how = "at a flush boundary of its schedule (empty buffer)"
+        else:   # a fresh machine: the refill is the flush that the uninterrupted run did not make
+            how = "without its replay buffer: refilled from here (logged as a flush)"
+            state["history"].append(dict(kind="flush", episode=state["episode"], reason="resumed without buffer",
+                                         env_actuations=state["env_actuations"]))
+        print(f"resumed at episode {state['episode']} ({state['updates']} updates, "
+              f"{state['env_actuations']:,} env-actuations) {how}")
     elif state["dpdx0"] == 0:
         state["dpdx0"] = measure_dpdx0(flow, bank, rng, args)
-    dpdx0, ckpt_path = state["dpdx0"], os.path.join(run_dir, "checkpoint.pt")
+    dpdx0 = state["dpdx0"]
     log_path = os.path.join(run_dir, "log.jsonl")
     with open(log_path, "w") as f:   # the log is the checkpoint's history: a killed run's tail goes
         f.writelines(json.dumps(h) + "\n" for h in state["history"])
@@ -816,7 +986,9 @@ def train(args, cfg, device, ckpt):
     tu = args.steps_per_actuation * cfg.dt
     print(f"experience: {args.episodes} episodes x {B} envs x {E} actuations = {n_act:,} env-actuations = "
           f"{n_act * tu:,.0f} time units ({E * tu:.1f} per episode, {n_act * args.steps_per_actuation:,} "
-          f"env solver steps); replay ratio ~ {args.updates_per_actuation * args.batch_size * args.seq_len / B:.1f}")
+          f"env solver steps); {args.updates_per_env_actuation * B:g} updates per batch actuation, each of "
+          f"{args.batch_size} x {args.seq_len} rows: replay ratio "
+          f"{args.updates_per_env_actuation * args.batch_size * args.seq_len:.1f}")
 
     def log(entry):
         state["history"].append(entry)
@@ -826,30 +998,52 @@ def train(args, cfg, device, ckpt):
     def evaluate(episode):
         t0 = time.perf_counter()
         m = run_episode(flow, ctrl, bank, rng, args, dpdx0)
-        entry = dict(kind="eval", episode=episode, dr=m["dr"], net_saving=m["net_saving"], **{"return": m["ret"]},
-                     unstable=m["unstable"], wall_s=time.perf_counter() - t0)
+        entry = dict(kind="eval", episode=episode, env_actuations=state["env_actuations"], dr=m["dr"],
+                     net_saving=m["net_saving"], **{"return": m["ret"]}, unstable=m["unstable"],
+                     wall_s=time.perf_counter() - t0)
         log(entry)
         return entry
 
-    def save_policy(path, dr, ns):
+    def save_policy(path, dr, ns, final):
         P.save_policy(path, learner.actor, dict(
             command=" ".join(sys.argv), git_commit=git_commit(), stage="marl-pretrain", run=args.run_name,
             preset=args.preset, episodes=state["episode"], grid=[cfg.ny, cfg.nx], patches=[cfg.ny // 4, cfg.nx // 4],
-            measured_dr=dr, measured_net_saving=ns, dpdx0=dpdx0, env_actuations=state["episode"] * B * E,
-            reset_every=args.reset_every, steps_per_actuation=args.steps_per_actuation))
+            measured_dr=dr, measured_net_saving=ns, measured_on="one noise-free training-length episode",
+            final=final, dpdx0=dpdx0, env_actuations=state["env_actuations"], updates=state["updates"],
+            reset_every=args.reset_every, steps_per_actuation=args.steps_per_actuation, bank_sha256=sha))
+
+    def end_of_invocation():
+        save_checkpoint(ckpt_path, args, state, learner, rng)
+        if args.save_buffer:
+            save_buffer(buf_path, buffer, buffer_stamp(args, state))
+        plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
 
     bar = tqdm(total=args.episodes * E, initial=state["episode"] * E, unit="act", desc="marl")
-    t_start = time.perf_counter()
+    t_start, est, stopped = time.perf_counter(), None, False
+    prior = [h["wall_s"] for h in state["history"] if h["kind"] == "train"]
+    est = prior[-1] if prior else None
     while state["episode"] < args.episodes:
         ep = state["episode"]
-        frac = min(1.0, ep / max(1, args.noise_decay_episodes - 1))
-        noise = args.noise_start + frac * (args.noise_end - args.noise_start)
+        eval_due = bool(args.eval_every) and (ep + 1) % args.eval_every == 0
+        if args.time_budget and est is not None:
+            need = est * (1.15 + eval_due) + 15   # the episode, an evaluation, the checkpoint and buffer writes
+            if time.perf_counter() - T_START + need > args.time_budget:
+                stopped = True
+                break
+        if flush_due(args, ep) and ep > 0:
+            buffer = SequenceBuffer(args.buffer_size)
+            log(dict(kind="flush", episode=ep, reason="schedule", env_actuations=state["env_actuations"]))
+        prog = min(1.0, state["env_actuations"] / max(1, args.noise_decay_actuations))
+        noise = args.noise_start * (args.noise_end / args.noise_start) ** prog if args.noise_start > 0 else 0.0
         t0 = time.perf_counter()
         m = run_episode(flow, ctrl, bank, rng, args, dpdx0, noise, learner, buffer, state, bar)
         wall = time.perf_counter() - t0
+        est = wall
         state["episode"] = ep + 1
-        entry = dict(kind="train", episode=ep + 1, **{"return": m["ret"]}, dr=m["dr"], net_saving=m["net_saving"],
-                     noise=noise, updates=state["updates"], buffer=buffer.size, unstable=m["unstable"],
+        entry = dict(kind="train", episode=ep + 1, env_actuations=state["env_actuations"],
+                     **{"return": m["ret"]}, dr=m["dr"], net_saving=m["net_saving"], noise=noise,
+                     random_actuations=m["random"], updates=state["updates"], buffer=buffer.size,
+                     unstable=m["unstable"],
                      **{k: m[k] for k in ("critic_loss", "q", "actor_loss", "q_pi", "temporal", "spatial",
                                           "mean", "energy") if k in m},
                      wall_s=wall, env_s=m["t_env"], update_s=m["t_upd"],
@@ -858,48 +1052,75 @@ def train(args, cfg, device, ckpt):
         log(entry)
         bar.set_postfix(ep=ep + 1, dr=f"{m['dr']:.3f}", noise=f"{noise:.3f}",
                         sps=f"{entry['env_steps_per_s']:.0f}", upd=state["updates"])
-        if args.eval_every and (ep + 1) % args.eval_every == 0:
+        if eval_due:
             ev = evaluate(ep + 1)
             if ev["dr"] > state["best_eval_dr"]:
                 state["best_eval_dr"] = ev["dr"]
-                save_policy(os.path.join(run_dir, "policy_best.pt"), ev["dr"], ev["net_saving"])
-        if (ep + 1) % args.save_every == 0 or ep + 1 == args.episodes:
-            save_checkpoint(ckpt_path, args, state, learner, buffer, rng)
+                save_policy(os.path.join(run_dir, "policy_best.pt"), ev["dr"], ev["net_saving"], False)
+        if (ep + 1) % args.save_every == 0 and ep + 1 < args.episodes:
+            save_checkpoint(ckpt_path, args, state, learner, rng)
             plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
     bar.close()
     train_wall = time.perf_counter() - t_start
 
-    # --- final noise-free evaluation, the policy file and the summary ---
-    ev = evaluate(state["episode"])
-    save_policy(os.path.join(run_dir, "policy.pt"), ev["dr"], ev["net_saving"])
-    plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
+    # --- the end of this invocation: a final noise-free evaluation once all episodes are done ---
+    ev = None
+    if not stopped:
+        ev = evaluate(state["episode"])
+    end_of_invocation()
+    last = [h for h in state["history"] if h["kind"] == "train"]
+    save_policy(os.path.join(run_dir, "policy.pt"), ev["dr"] if ev else None, ev["net_saving"] if ev else None,
+                not stopped)
     tr = [h for h in state["history"] if h["kind"] == "train"]
     tot = lambda k: sum(h[k] for h in tr)
     summary = dict(
         run=args.run_name, preset=args.preset, device=str(device),
         device_name=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         torch=torch.__version__, grid=[cfg.nx, cfg.ny, cfg.nz], patches=[cfg.ny // 4, cfg.nx // 4], envs=B,
-        episodes=state["episode"], env_actuations=state["episode"] * B * E,
-        time_units=state["episode"] * B * E * tu, updates=state["updates"], dpdx0=dpdx0,
-        final_eval_dr=ev["dr"], final_eval_net_saving=ev["net_saving"],
+        episodes=state["episode"], episodes_planned=args.episodes, complete=not stopped,
+        env_actuations=state["env_actuations"], time_units=state["env_actuations"] * tu, updates=state["updates"],
+        dpdx0=dpdx0, bank=os.path.basename(bpath), bank_sha256=sha,
+        final_eval_dr=ev["dr"] if ev else None, final_eval_net_saving=ev["net_saving"] if ev else None,
         best_eval_dr=state["best_eval_dr"] if math.isfinite(state["best_eval_dr"]) else None,
-        last_train_dr=tr[-1]["dr"] if tr else None, wall_s_this_invocation=train_wall,
+        last_train_dr=last[-1]["dr"] if last else None, wall_s_this_invocation=train_wall,
+        wall_s_all_invocations=tot("wall_s") + sum(h["wall_s"] for h in state["history"] if h["kind"] == "eval"),
         env_steps_per_s=tot("wall_s") and B * E * args.steps_per_actuation * len(tr) / tot("wall_s"),
         actuations_per_s=tot("wall_s") and B * E * len(tr) / tot("wall_s"),
         env_only_steps_per_s=tot("env_s") and B * E * args.steps_per_actuation * len(tr) / tot("env_s"),
         ms_per_update=1e3 * tot("update_s") / max(1, state["updates"]), args=asdict(args))
-    tmp = os.path.join(run_dir, "summary.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(tmp, os.path.join(run_dir, "summary.json"))
-    print(f"done: eval DR {ev['dr']:.4f}, net saving {ev['net_saving']:.4f}; "
-          f"{summary['env_steps_per_s']:.0f} env-steps/s = {summary['actuations_per_s']:.1f} env-actuations/s "
-          f"overall ({summary['env_only_steps_per_s']:.0f} env-steps/s in the solver + policy alone), "
-          f"{summary['ms_per_update']:.1f} ms per update; policy in {run_dir}/policy.pt")
+    write_json(os.path.join(run_dir, "summary.json"), summary)
+    speed = (f"{summary['env_steps_per_s']:.0f} env-steps/s = {summary['actuations_per_s']:.1f} env-actuations/s "
+             f"overall ({summary['env_only_steps_per_s']:.0f} env-steps/s in the solver + policy alone), "
+             f"{summary['ms_per_update']:.1f} ms per update")
+    if stopped:
+        print(f"stopped by --time-budget {args.time_budget:g} s at episode {state['episode']} of {args.episodes} "
+              f"({state['env_actuations']:,} env-actuations); {speed}; continue with --run-name {args.run_name} "
+              "--resume")
+    else:
+        print(f"done: eval DR {ev['dr']:.4f}, net saving {ev['net_saving']:.4f}; {speed}; policy in "
+              f"{run_dir}/policy.pt")
     return 0
 
 
+def write_json(path, obj):
+    """Strict JSON (NaN and inf become null), written atomically."""
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(clean(obj), f, indent=2, allow_nan=False)
+    os.replace(tmp, path)
+
+
 def main(argv=None):
+    global T_START
+    T_START = time.perf_counter()   # --time-budget counts the whole invocation: set-up and compilation too
     try:
         return train(*setup(argv))
     except (ConfigError, S.SolverError, P.CheckpointError) as e:

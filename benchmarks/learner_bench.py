@@ -1,0 +1,86 @@
+"""Time one MADDPG update of pretrain_marl.Learner (critic step + actor step + Polyak) on
+synthetic windows of the mfu preset's shape: batch 128 windows of K + L = 4 + 16 actuations,
+16 x 16 patches, 64 x 64 wall. Rows: fp32 matmuls, TF32 matmuls (the default on CUDA), and
+bf16 autocast (timing only: the Q values, ~100, would keep 3 significant digits).
+
+    python benchmarks/learner_bench.py --out results/bench/learner.json     # on the GPU
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import pretrain_marl as pm  # noqa: E402
+
+
+def windows(n, K, L, grid, patches, device):
+    W = K + L
+    g = torch.Generator(device="cpu").manual_seed(0)
+    r = lambda *s: torch.randn(*s, generator=g).to(device)
+    return dict(obs=0.06 * r(n, W + 1, 2, *grid), act=r(n, W, *patches).clamp(-1, 1), rew=r(n, W),
+                prev0=r(n, *patches).clamp(-1, 1), h0=torch.zeros(n, patches[0] * patches[1], 64, device=device),
+                t0=torch.full((n,), 12, dtype=torch.long, device=device),
+                rows_ok=torch.ones(n, W + 1, dtype=torch.bool, device=device),
+                steps_ok=torch.ones(n, W, dtype=torch.bool, device=device))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--reps", type=int, default=20, help="timed updates per row")
+    ap.add_argument("--batch-size", type=int, default=128, help="windows per update")
+    ap.add_argument("--out", default="", help="JSON file for the rows ('' = print only)")
+    a = ap.parse_args()
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    args = pm.Args(preset="mfu")
+    for k, v in pm.PRESET_DEFAULTS["mfu"].items():
+        setattr(args, k, v)
+    args.batch_size = a.batch_size
+    grid, patches = (64, 64), (16, 16)
+    batch = windows(a.batch_size, args.burn_in, args.seq_len, grid, patches, dev)
+    rows = []
+    for name in ("fp32", "tf32", "bf16-autocast"):
+        args.learner_precision = "tf32" if name == "tf32" else "fp32"
+        torch.manual_seed(0)
+        learner = pm.Learner(args, grid, dev, torch.float32)
+        amp = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=name == "bf16-autocast")
+
+        def step():
+            with learner.precision(), amp:
+                info = learner.update(batch)
+            return info
+
+        t0 = time.perf_counter()
+        step()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        first = time.perf_counter() - t0
+        for _ in range(3):
+            step()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+        t0 = time.perf_counter()
+        for _ in range(a.reps):
+            info = step()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        ms = 1e3 * (time.perf_counter() - t0) / a.reps
+        row = dict(precision=name, ms_per_update=ms, first_update_s=first, batch=a.batch_size,
+                   seq=args.burn_in + args.seq_len, critic_loss=float(info["critic_loss"]),
+                   peak_gib=torch.cuda.max_memory_allocated() / 2**30 if dev.type == "cuda" else None)
+        rows.append(row)
+        print(json.dumps(row))
+    out = dict(device=torch.cuda.get_device_name() if dev.type == "cuda" else "cpu", torch=torch.__version__,
+               rows=rows)
+    if a.out:
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        with open(a.out, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
