@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# One resumable chunk of the mfu pre-training on a GPU machine, its files copied to $OUT (8 at most).
+#   BUDGET=470 bash benchmarks/device_pretrain.sh            # resumes runs/$RUN, else the committed
+#   BENCH=1 BUDGET=430 bash benchmarks/device_pretrain.sh    # checkpoint in results/pretrain/$RUN
+# On a machine that ran the previous chunk, runs/$RUN/buffer.pt continues the replay buffer exactly;
+# on a fresh one the run refills it (pretrain_marl.py logs that as a flush).
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+RUN=${RUN:-mfu_marl}; BUDGET=${BUDGET:-470}; KEEP=results/pretrain/$RUN
+OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN"
+nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
+if [ ! -f "runs/$RUN/checkpoint.pt" ] && [ -f "$KEEP/checkpoint.pt" ]; then
+  cp "$KEEP/checkpoint.pt" "runs/$RUN/" && echo "fresh machine: checkpoint restored from $KEEP"
+fi
+if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset mfu"; fi
+[ -n "${BENCH:-}" ] && python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
+python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} > "$OUT/train.log" 2>&1; rc=$?
+tr '\r' '\n' < "$OUT/train.log" | grep -v -E "^(marl|spin-up):" | tail -30
+for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt; do
+  cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
+done
+[ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null
+python - "$OUT/log.jsonl" <<'PY' 2>/dev/null
+import json, sys
+for l in open(sys.argv[1]):
+    h = json.loads(l)
+    print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in h.items()
+           if k in ("kind", "episode", "env_actuations", "dr", "noise", "updates", "critic_loss", "q", "q_pi",
+                    "wall_s", "env_s", "update_s", "ms_per_update", "unstable", "reason")})
+PY
+ls -la "$OUT"
+exit $rc
