@@ -1019,13 +1019,11 @@ def train(args, cfg, device, ckpt):
         plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
 
     bar = tqdm(total=args.episodes * E, initial=state["episode"] * E, unit="act", desc="marl")
-    t_start, est, stopped = time.perf_counter(), None, False
-    prior = [h["wall_s"] for h in state["history"] if h["kind"] == "train"]
-    est = prior[-1] if prior else None
+    t_start, est, stopped, done_here = time.perf_counter(), None, False, 0
     while state["episode"] < args.episodes:
         ep = state["episode"]
         eval_due = bool(args.eval_every) and (ep + 1) % args.eval_every == 0
-        if args.time_budget and est is not None:
+        if args.time_budget and done_here:   # every invocation trains at least one episode
             need = est * (1.15 + eval_due) + 15   # the episode, an evaluation, the checkpoint and buffer writes
             if time.perf_counter() - T_START + need > args.time_budget:
                 stopped = True
@@ -1038,7 +1036,7 @@ def train(args, cfg, device, ckpt):
         t0 = time.perf_counter()
         m = run_episode(flow, ctrl, bank, rng, args, dpdx0, noise, learner, buffer, state, bar)
         wall = time.perf_counter() - t0
-        est = wall
+        est, done_here = wall, done_here + 1
         state["episode"] = ep + 1
         entry = dict(kind="train", episode=ep + 1, env_actuations=state["env_actuations"],
                      **{"return": m["ret"]}, dr=m["dr"], net_saving=m["net_saving"], noise=noise,
@@ -1064,10 +1062,11 @@ def train(args, cfg, device, ckpt):
     train_wall = time.perf_counter() - t_start
 
     # --- the end of this invocation: a final noise-free evaluation once all episodes are done ---
+    end_of_invocation()   # before the final evaluation, whose draws a resumed run must not see
     ev = None
     if not stopped:
         ev = evaluate(state["episode"])
-    end_of_invocation()
+        plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
     last = [h for h in state["history"] if h["kind"] == "train"]
     save_policy(os.path.join(run_dir, "policy.pt"), ev["dr"] if ev else None, ev["net_saving"] if ev else None,
                 not stopped)

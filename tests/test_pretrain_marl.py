@@ -200,27 +200,87 @@ def log_entries(path):
         return [{k: v for k, v in json.loads(line).items() if k not in drop} for line in f]
 
 
+def resume(tmp_path, name, *extra):
+    return subprocess.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), "--run-name", name, "--resume",
+                           "--device", "cpu", *extra], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+
+
+COMMON = ("--save-every", "1", "--eval-every", "2", "--noise-decay-actuations", "24", "--random-actuations", "2")
+
+
 def test_resume_equals_uninterrupted(tmp_path):
-    common = ("--save-every", "1", "--save-buffer", "--eval-every", "2", "--noise-decay-episodes", "3")
-    a = run(tmp_path, "--run-name", "a", "--episodes", "3", *common)
+    """Chunks cut by --time-budget (a budget too small for anything: one episode per invocation)
+    continue the replay buffer from buffer.pt and give the uninterrupted run's log and policy."""
+    a = run(tmp_path, "--run-name", "a", "--episodes", "3", *COMMON)
     assert a.returncode == 0, a.stderr[-2000:]
-    b1 = run(tmp_path, "--run-name", "b", "--episodes", "2", *common)
-    assert b1.returncode == 0, b1.stderr[-2000:]
-    b2 = subprocess.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), "--run-name", "b", "--resume",
-                         "--episodes", "3", "--device", "cpu"], capture_output=True, text=True, cwd=tmp_path,
-                        timeout=300)
-    assert b2.returncode == 0, b2.stderr[-2000:]
+    b = run(tmp_path, "--run-name", "b", "--episodes", "3", "--time-budget", "0.001", *COMMON)
+    assert b.returncode == 0 and "stopped by --time-budget" in b.stdout, b.stdout[-2000:] + b.stderr[-2000:]
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["complete"] is False
+    for _ in range(2):
+        r = resume(tmp_path, "b", "--time-budget", "0.001")
+        assert r.returncode == 0 and "its replay buffer from" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "done: eval DR" in r.stdout
     la, lb = log_entries(tmp_path / "a" / "log.jsonl"), log_entries(tmp_path / "b" / "log.jsonl")
     assert [e["kind"] for e in la] == ["train", "train", "eval", "train", "eval"]
+    assert la[0]["random_actuations"] == 2 and la[1]["random_actuations"] == 0
     assert la[-2]["updates"] > 0 and "critic_loss" in la[-2]
     assert la == lb
     pa, _ = P.load_policy(tmp_path / "a" / "policy.pt")
     pb, meta = P.load_policy(tmp_path / "b" / "policy.pt")
     assert all(torch.equal(x, y) for x, y in zip(pa.state_dict().values(), pb.state_dict().values()))
-    assert meta["episodes"] == 3 and meta["grid"] == [16, 16] and "git_commit" in meta
+    assert meta["episodes"] == 3 and meta["grid"] == [16, 16] and "git_commit" in meta and meta["final"]
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
-    assert summary["episodes"] == 3 and summary["env_actuations"] == 3 * 2 * 4
+    assert summary["episodes"] == 3 and summary["env_actuations"] == 3 * 2 * 4 and summary["complete"]
     assert (tmp_path / "b" / "training_curve.png").stat().st_size > 0
+
+
+def test_flush_schedule_makes_a_fresh_machine_resume_exact(tmp_path):
+    """--buffer-flush-every 2: a run resumed at episode 2 without buffer.pt (a fresh machine) equals
+    the uninterrupted run with the same flushes; resumed off the schedule, the refill is logged."""
+    flush = ("--buffer-flush-every", "2", "--episodes", "4", *COMMON)
+    a = run(tmp_path, "--run-name", "a", *flush)
+    assert a.returncode == 0, a.stderr[-2000:]
+    la = log_entries(tmp_path / "a" / "log.jsonl")
+    assert [e["kind"] for e in la] == ["train", "train", "eval", "flush", "train", "train", "eval", "eval"]
+    after = next(e for e in la if e["kind"] == "train" and e["episode"] == 3)
+    assert after["buffer"] < la[1]["buffer"] + 2   # emptied, then one episode's windows
+    b = run(tmp_path, "--run-name", "b", "--time-budget", "0.001", *flush)
+    assert b.returncode == 0, b.stderr[-2000:]
+    r = resume(tmp_path, "b", "--time-budget", "0.001")    # episode 2, buffer kept
+    assert r.returncode == 0, r.stderr[-2000:]
+    os.remove(tmp_path / "b" / "buffer.pt")                  # a fresh machine
+    r = resume(tmp_path, "b")
+    assert r.returncode == 0 and "at a flush boundary" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    assert log_entries(tmp_path / "b" / "log.jsonl") == la
+    c = run(tmp_path, "--run-name", "c", "--time-budget", "0.001", *flush)
+    assert c.returncode == 0, c.stderr[-2000:]
+    os.remove(tmp_path / "c" / "buffer.pt")
+    r = resume(tmp_path, "c", "--time-budget", "0.001")
+    assert r.returncode == 0 and "refilled from here" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    lc = log_entries(tmp_path / "c" / "log.jsonl")
+    assert lc[1] == dict(kind="flush", episode=1, reason="resumed without buffer", env_actuations=8)
+    assert lc[2]["buffer"] < la[1]["buffer"]
+
+
+def test_compact_bank_round_trip(tmp_path):
+    """save_bank keeps u, v, w in float16; load_bank projects them back to a divergence-free field."""
+    import solver as S
+    cfg = S.Config.preset("demo", nx=16, ny=16, nz=24, det_index=6)
+    flow = S.Channel(cfg, batch=2, device="cpu", dtype=torch.float64)
+    flow.init_laminar(noise=0.3, vortices=0.3, seed=3)
+    flow.advance(20)
+    path = str(tmp_path / "bank.h5")
+    pm.save_bank(path, {k: getattr(flow, k) for k in "uvw"}, cfg)
+    bank = pm.load_bank(path, cfg, torch.device("cpu"), torch.float64)
+    for k in "uvw":
+        assert bank[k].shape == flow.u.shape
+        assert (bank[k] - getattr(flow, k)).abs().max() < 2e-3 * flow.u.abs().max()
+    chk = S.Channel(cfg, batch=2, device="cpu", dtype=torch.float64)
+    chk.load_state(bank)
+    div = S.divergence(chk.u, chk.v, chk.w, chk.ww, chk.c).abs().max()
+    assert div < 1e-10, div
+    with pytest.raises(pm.ConfigError, match="grid is"):
+        pm.load_bank(path, S.Config.preset("demo"), torch.device("cpu"), torch.float64)
 
 
 @pytest.mark.parametrize("argv, message", [
