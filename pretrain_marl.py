@@ -36,8 +36,17 @@ The algorithm as implemented:
            at the interval's end); --reward net_saving charges the wall power too:
            r = c (1 - (P_p + W_w / H) / P_p0). dpdx_0 is measured at start-up from an uncontrolled
            run of every environment (--baseline-actuations) unless --dpdx0 is given.
-  exploration  Gaussian noise on the raw actions, std linear from --noise-start to --noise-end
-           over --noise-decay-episodes, clipped to [-1, 1]; the noisy action is fed back.
+  exploration  uniform random raw actions in [-1, 1] for the first --random-actuations env-
+           actuations, then Gaussian noise on the raw actions, its std decaying exponentially from
+           --noise-start to --noise-end over --noise-decay-actuations, clipped to [-1, 1]; the noisy
+           action is fed back. Updates: --updates-per-env-actuation per actuation of each env, so
+           B envs make B times as many per batch actuation (the reference's 2 every 20 actuations
+           of its one env = 0.1), once the buffer holds --learning-starts env-actuations.
+  chunks   --time-budget stops at an episode boundary with the checkpoint (a few MB, no buffer)
+           written; the buffer goes to runs/NAME/buffer.pt. A resume that finds it continues
+           exactly; one on a fresh machine refills the buffer, which the log records as a flush;
+           --buffer-flush-every N makes that part of the schedule (chunks at multiples of N then
+           equal the uninterrupted run).
   episodes all flows start together from a bank of turbulent fields (--bank, an HDF5 of
            solver.py). Members are drawn cyclically in random order, each shifted by a random
            whole number of cells in x and y (torch.roll: an exact symmetry of the periodic
@@ -49,11 +58,15 @@ The algorithm as implemented:
 
 Launch:
     python pretrain_marl.py                                       # no GPU: the tiny demo, ~15 s
-    python pretrain_marl.py --preset mfu --bank runs/mfu_bank32/field.h5 --run-name mfu_marl  # H100
+    python pretrain_marl.py --preset mfu --run-name mfu_marl      # H100, from data/mfu_bank.h5
     python pretrain_marl.py --run-name mfu_marl --resume          # after an interruption
-    python pretrain_marl.py --run-name mfu_marl --resume --episodes 800                     # extend
-Outputs in runs/NAME/: log.jsonl, training_curve.png, checkpoint.pt, summary.json, policy.pt (the
-final actor, policy.load_policy format), policy_best.pt (best deterministic evaluation).
+    python pretrain_marl.py --preset mfu --run-name mfu_marl --time-budget 470   # one chunk; then
+    python pretrain_marl.py --run-name mfu_marl --resume --time-budget 470       # ... the next ones
+    python pretrain_marl.py --run-name mfu_marl --resume --episodes 60           # extend
+    BUDGET=470 bash benchmarks/device_pretrain.sh                 # a chunk on a short GPU lease
+Outputs in runs/NAME/: log.jsonl, training_curve.png, checkpoint.pt, buffer.pt, summary.json,
+policy.pt (the actor when the invocation ended, policy.load_policy format; meta 'final' says
+whether training was complete), policy_best.pt (best noise-free evaluation episode).
 """
 import copy
 import dataclasses
@@ -875,23 +888,29 @@ def git_commit():
 
 
 def plot_curve(history, path):
+    """DR (training episodes with their exploration noise, and noise-free evaluations), return,
+    critic loss and Q, and the actor's penalty terms against env-actuations of experience."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    tr, ev = ([h for h in history if h["kind"] == k] for k in ("train", "eval"))
-    col = lambda rows, k: [h.get(k, np.nan) for h in rows]
+    tr, ev, fl = ([h for h in history if h["kind"] == k] for k in ("train", "eval", "flush"))
+    col = lambda rows, k: np.array([h.get(k, np.nan) if h.get(k) is not None else np.nan for h in rows], float)
+    x = lambda rows: col(rows, "env_actuations") / 1e3
     fig, ax = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
-    ax[0, 0].plot(col(tr, "episode"), col(tr, "dr"), label="training (noisy)")
-    ax[0, 0].plot(col(ev, "episode"), col(ev, "dr"), "o", label="evaluation (no noise)")
-    ax[0, 1].plot(col(tr, "episode"), col(tr, "return"), label="return")
-    for k in ("critic_loss", "q"):
-        ax[1, 0].plot(col(tr, "episode"), col(tr, k), label=k)
+    ax[0, 0].plot(x(tr), 100 * col(tr, "dr"), ".-", label="training episodes (with noise)")
+    ax[0, 0].plot(x(ev), 100 * col(ev, "dr"), "o", label="evaluation episodes (no noise)")
+    ax[0, 0].axhline(0, color="0.6", lw=0.8)
+    ax[0, 1].plot(x(tr), col(tr, "return"), ".-", label="return (sum of rewards, mean over envs)")
+    for k in ("critic_loss", "q", "q_pi"):
+        ax[1, 0].plot(x(tr), col(tr, k), ".-", label=k)
     for k in ("temporal", "spatial", "mean", "energy", "noise"):
-        ax[1, 1].semilogy(col(tr, "episode"), col(tr, k), "k--" if k == "noise" else "-",
-                          label="noise std" if k == "noise" else k)
-    for a, y in zip(ax.flat, ("drag reduction", "return", "", "auxiliary losses (raw a)")):
-        a.set(xlabel="episode", ylabel=y)
-        a.legend()
+        ax[1, 1].semilogy(x(tr), col(tr, k), "k--" if k == "noise" else ".-",
+                          label="exploration std" if k == "noise" else k)
+    for a, y in zip(ax.flat, ("drag reduction (%)", "return", "critic", "actor penalty terms (raw a)")):
+        for h in fl:
+            a.axvline(h["env_actuations"] / 1e3, color="0.8", lw=0.8, ls=":")
+        a.set(xlabel="env-actuations (thousands)", ylabel=y)
+        a.legend(fontsize=8)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
