@@ -47,14 +47,14 @@ The algorithm as implemented:
            exactly; one on a fresh machine refills the buffer, which the log records as a flush;
            --buffer-flush-every N makes that part of the schedule (chunks at multiples of N then
            equal the uninterrupted run).
-  episodes all flows start together from a bank of turbulent fields (--bank, an HDF5 of
-           solver.py). Members are drawn cyclically in random order, each shifted by a random
-           whole number of cells in x and y (torch.roll: an exact symmetry of the periodic
-           channel). A bank with fewer members than envs gives shifted replicas that part only
-           through exploration noise and chaos: make one with >= --envs members for production
-           (python solver.py --preset mfu --batch 32 --time 300 --out runs/mfu_bank32). Without
-           --bank the demo grid uses data/demo_field.h5; other grids spin a bank up from the laminar
-           trip and keep it as runs/NAME/bank.h5.
+  episodes all flows start together from a bank of turbulent fields: --bank, else the shipped
+           compact bank of the preset (data/demo_field.h5, data/mfu_bank.h5: 8 independent mfu
+           flows, float16 u, v, w, projected on load), else a spin-up of the run's own B flows from
+           the laminar trip, whose first --bank-members are kept as runs/NAME/bank.h5. Members are
+           drawn cyclically in random order, each rolled by a random whole number of cells in x and
+           y (an exact symmetry of the periodic channel; rolls that are not multiples of the 4-cell
+           patch also change what each patch sees). The bank's sha256 is kept in the checkpoint: a
+           resume from another bank is refused.
 
 Launch:
     python pretrain_marl.py                                       # no GPU: the tiny demo, ~15 s
