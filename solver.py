@@ -1360,10 +1360,14 @@ def load_field(path: str) -> dict:
         raise SolverError(f"field file not found: {path}")
     try:
         with h5py.File(path, "r") as h:
-            out = {k: np.asarray(h[k]) for k in ("u", "v", "w", "p")}
+            # a compact bank (pretrain_marl.save_bank) holds float16 u, v, w and no p: the first
+            # step's projection removes the rounding's divergence, and p starts at zero
+            out = {k: np.asarray(h[k]).astype(np.float64) if h[k].dtype == np.float16 else np.asarray(h[k])
+                   for k in ("u", "v", "w")}
+            out["p"] = np.asarray(h["p"]) if "p" in h else np.zeros_like(out["u"])
             out["ww"] = np.asarray(h["ww"]) if "ww" in h else None
             out["config"] = json.loads(h.attrs["config"])
-            out["time"], out["step"] = float(h.attrs["time"]), int(h.attrs["step"])
+            out["time"], out["step"] = float(h.attrs.get("time", 0.0)), int(h.attrs.get("step", 0))
             out["run"] = {k: np.asarray(v) for k, v in h["run"].items()} if "run" in h else {}
     except (OSError, KeyError, ValueError) as e:
         raise SolverError(f"corrupt or incomplete field file {path}: {e}") from None
