@@ -961,6 +961,14 @@ def train(args, cfg, device, ckpt):
 
     # --- environments: the bank of initial fields and B flows in one batch ---
     flow = S.Channel(cfg, batch=B, device=device, dtype=dtype)
+    compile_s = None
+    if device.type == "cuda":   # compile and capture now, timed (every use of the flow starts with a reset)
+        t0 = time.perf_counter()
+        flow.advance(1)
+        flow.pop_log()
+        torch.cuda.synchronize()
+        compile_s = time.perf_counter() - t0
+        print(f"solver compile + graph capture + first step: {compile_s:.1f} s")
     bpath = bank_path(args)
     if not os.path.isfile(bpath):
         spin_up_bank(flow, args, bpath)
@@ -1039,6 +1047,7 @@ def train(args, cfg, device, ckpt):
 
     bar = tqdm(total=args.episodes * E, initial=state["episode"] * E, unit="act", desc="marl")
     t_start, est, stopped, done_here = time.perf_counter(), None, False, 0
+    setup_s = t_start - T_START
     while state["episode"] < args.episodes:
         ep = state["episode"]
         eval_due = bool(args.eval_every) and (ep + 1) % args.eval_every == 0
@@ -1101,6 +1110,7 @@ def train(args, cfg, device, ckpt):
         final_eval_dr=ev["dr"] if ev else None, final_eval_net_saving=ev["net_saving"] if ev else None,
         best_eval_dr=state["best_eval_dr"] if math.isfinite(state["best_eval_dr"]) else None,
         last_train_dr=last[-1]["dr"] if last else None, wall_s_this_invocation=train_wall,
+        setup_s_this_invocation=setup_s, compile_s_this_invocation=compile_s,
         wall_s_all_invocations=tot("wall_s") + sum(h["wall_s"] for h in state["history"] if h["kind"] == "eval"),
         env_steps_per_s=tot("wall_s") and B * E * args.steps_per_actuation * len(tr) / tot("wall_s"),
         actuations_per_s=tot("wall_s") and B * E * len(tr) / tot("wall_s"),
