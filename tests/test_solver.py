@@ -612,3 +612,41 @@ def test_no_rhs_is_held_between_steps(monkeypatch):
         f = random_flow(small(nz=8), batch=1, seed=1)
         f.advance(2)
         assert all((r is None) != in_place for r in f._r)
+
+
+# 20 fp64 CPU steps of the demo grid from data/demo_field.h5 (default Config): the values the
+# default numerical path gave before the explicit-grid and forcing options existed
+PINNED_DPDX = [-0.00419923671248747, -0.00419966075514315, -0.00420008179880081,
+               -0.00420049950213481, -0.00420091379364658, -0.00420132460408457,
+               -0.00420173186620909, -0.00420213551454404, -0.00420253548495892,
+               -0.00420293171456428, -0.00420332414176401, -0.00420371270582423,
+               -0.00420409734704307, -0.00420447800680296, -0.00420485462715264,
+               -0.0042052271510814, -0.00420559552251914, -0.00420595968616653,
+               -0.0042063195876387, -0.00420667517339996]
+PINNED_FIELDS = {  # sum, sum of squares, value at [k=5, j=7, i=11]
+    "u": (42999.261183484276, 42586.56965131939, 0.8045426663725214),
+    "v": (66.17263811288448, 118.92252381070408, 0.09139742122312068),
+    "w": (0.0, 64.06831834079347, -0.016315385600072847),
+    "p": (5.787734896941761, 2.141859566981789, 0.005920022053392877),
+}
+
+
+def demo_steps(nsteps=20, **over):
+    fld = S.load_field(os.path.join(ROOT, "data", "demo_field.h5"))
+    f = S.Channel(S.Config.preset("demo", **over), dtype=F64)
+    f.load_state({k: fld[k][0] for k in ("u", "v", "w", "p", "ww")})
+    f.advance(nsteps)
+    return f
+
+
+def test_default_path_pinned_demo_20_steps():
+    f = demo_steps()
+    dpdx = f.pop_log()["dpdx"][:, 0].numpy()
+    np.testing.assert_allclose(dpdx, PINNED_DPDX, rtol=1e-12, atol=0)
+    for k, (s, s2, pt) in PINNED_FIELDS.items():
+        a = getattr(f, k)[0]
+        assert abs(float(a.sum()) - s) <= 1e-12 * max(1.0, abs(s)) + 1e-12, k
+        assert abs(float((a * a).sum()) - s2) <= 1e-12 * s2, k
+        assert abs(float(a[5, 7, 11]) - pt) <= 1e-12 * abs(pt) + 1e-15, k
+    assert abs(float(f.bulk_velocity()[0]) - 1.0) <= 1e-14
+    assert abs(float(f.scalars()["tau_w"][0]) - 0.004206851585665289) <= 1e-12 * 0.0042
