@@ -54,7 +54,8 @@ from torch._higher_order_ops.associative_scan import associative_scan
 os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":16:8")
 
 __all__ = ["Config", "PRESETS", "Grid", "Channel", "SolverError", "laminar_profile",
-           "save_field", "load_field", "read_cans", "write_cans", "tile_field", "regrid_z"]
+           "save_field", "load_field", "read_cans", "write_cans", "tile_field", "regrid_z",
+           "read_grid", "write_grid"]
 
 
 class SolverError(ValueError):
@@ -84,8 +85,29 @@ class Config:
     ny: int = 64                # cells in y (uniform)
     nz: int = 100               # cells in z (stretched towards the wall)
     gr: float = 1.5             # CaNS one-wall stretching zf = H[1 + tanh(gr(k/N-1))/tanh(gr)]; 0 = uniform
+    zf: tuple | None = None     # explicit wall-normal grid: the nz+1 faces zf[0] = 0 (wall) .. zf[nz] = lz
+                                # (symmetry plane), strictly increasing; cell widths dzf = diff(zf). It
+                                # replaces the gr stretching (gr is then ignored); None = the gr grid
+    grid_file: str = ""         # explicit grid from a file (read_grid; gr ignored): CaNS's grid.bin or grid.out
+                                # (its cell widths dzf as CaNS computed them, so CaNS's grid is reproduced
+                                # exactly: CaNS forms k/N in single precision, so its gr grid differs from
+                                # ours by up to 3e-8 in z), a field file of save_field (.h5: the grid it was
+                                # run on), a .npy or a text file of the nz+1 faces; '' = zf or the gr grid
     re_b: float = 2870.0        # bulk Reynolds number U_b H / nu
     dt: float = 0.0085          # fixed time step (paper: 0.0085, 50 steps per actuation)
+    forcing: str = "exact"      # the uniform streamwise body force of each RK substep that drives the flow at
+                                # U_b = 1: 'exact' chooses it so that U_b after the substep's implicit z-solve is 1
+                                # to round-off (its round-off defect is taken out at the next substep and not
+                                # counted in dp/dx); 'cans' is CaNS's f = 1 - <u*>, the volume mean of the
+                                # predicted u* with the whole explicit z-diffusion, added before the
+                                # Crank-Nicolson half of that diffusion is taken back and before the solve, and
+                                # dp/dx = -sum(f)/dt. The no-slip solve does not keep that mean: with 'cans'
+                                # U_b - 1 = -(f12/2) dtau_w/H, half the last substep's f12 = (gamma+rho) dt times
+                                # its change of the mean wall shear nu dU/dz|_wall, ~1e-10 (-2.0e-10 .. 4.0e-11 over
+                                # 100 steps from data/demo_field.h5, where dp/dx differs from 'exact' by up to
+                                # 3.3e-10; a state that starts off U_b = 1 adds (1 - U_b)/dt to the first step's
+                                # dp/dx, which 'exact' leaves out). 'cans' reproduces CaNS to round-off
+                                # (VALIDATION.md); with explicit z-diffusion the two agree to round-off
     det_index: int = 20         # detection plane, CaNS 1-based index k: u at zc[k-1], w at zf[k]
     implicit_z: bool = True     # Crank-Nicolson wall-normal diffusion (paper's build); False = explicit
     poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
@@ -105,6 +127,13 @@ class Config:
                                 # this many flows one after the other (in one CUDA graph); 0 = auto:
                                 # one at a time for flows that fill the GPU alone (>= BIG_FLOW_POINTS
                                 # grid points, on CUDA: the paper grid), else the whole batch at once
+
+    def __post_init__(self):
+        if self.zf is not None and not isinstance(self.zf, str):   # a list (e.g. from JSON) held as a tuple
+            try:
+                self.zf = tuple(float(z) for z in np.asarray(self.zf, dtype=np.float64).reshape(-1))
+            except (TypeError, ValueError):
+                raise SolverError("zf must be a sequence of nz+1 numbers (the wall-normal faces)") from None
 
     @staticmethod
     def preset(name: str, **overrides) -> "Config":
@@ -129,6 +158,12 @@ class Config:
             raise SolverError(f"poisson='{self.poisson}': choose 'auto', 'eig', 'thomas', 'scan' or 'sweep'")
         if self.gr < 0:
             raise SolverError("gr must be >= 0")
+        if self.zf is not None:
+            if self.grid_file:
+                raise SolverError("give the explicit grid as zf or as grid_file, not both")
+            check_faces(self.zf, self.nz, self.lz, "zf")
+        if self.forcing not in ("exact", "cans"):
+            raise SolverError(f"forcing='{self.forcing}': choose 'exact' or 'cans'")
         if self.cn_solve not in ("auto", "band", "block", "dense", "scan", "sweep"):
             raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'block', 'dense', 'scan' or 'sweep'")
         if self.flow_chunk < 0:
@@ -145,15 +180,24 @@ class Grid:
         cfg.check()
         self.cfg = cfg
         n = cfg.nz
-        s = np.arange(n + 1) / n
-        if cfg.gr > 0:
-            zf = cfg.lz * (1.0 + np.tanh(cfg.gr * (s - 1.0)) / np.tanh(cfg.gr))
+        self.explicit = bool(cfg.grid_file) or cfg.zf is not None
+        if cfg.grid_file:
+            g = read_grid(cfg.grid_file, n, cfg.lz)
+            zf, self.dzf, self.zc = g["zf"], g["dzf"], g["zc"]
+        elif cfg.zf is not None:
+            zf = np.array(cfg.zf, dtype=np.float64)
+            self.dzf = np.diff(zf)
+            self.zc = 0.5 * (zf[:-1] + zf[1:])
         else:
-            zf = cfg.lz * s
-        zf[0], zf[-1] = 0.0, cfg.lz
+            s = np.arange(n + 1) / n
+            if cfg.gr > 0:
+                zf = cfg.lz * (1.0 + np.tanh(cfg.gr * (s - 1.0)) / np.tanh(cfg.gr))
+            else:
+                zf = cfg.lz * s
+            zf[0], zf[-1] = 0.0, cfg.lz
+            self.dzf = np.diff(zf)                     # (n) cell widths
+            self.zc = 0.5 * (zf[:-1] + zf[1:])         # (n) cell centres
         self.zf = zf                                   # (n+1) faces, zf[0] wall, zf[n] symmetry
-        self.dzf = np.diff(zf)                         # (n) cell widths
-        self.zc = 0.5 * (zf[:-1] + zf[1:])             # (n) cell centres
         # distance between centres k and k+1 (face k+1); the last uses a mirrored ghost cell
         self.dzc = 0.5 * (self.dzf + np.append(self.dzf[1:], self.dzf[-1]))
         self.dzc_wall = self.dzf[0]                    # centre 0 to its mirrored ghost centre
@@ -191,6 +235,92 @@ class Grid:
             else:
                 b[0] = 1 / (dzc[0] * dzf[0])
         return A, b
+
+
+def check_faces(zf, nz: int, lz: float, what: str) -> np.ndarray:
+    """The nz+1 wall-normal faces zf as float64, or a SolverError saying what is wrong with them."""
+    try:
+        z = np.asarray(zf, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SolverError(f"{what}: not an array of numbers") from None
+    if z.ndim != 1 or z.size != nz + 1:
+        raise SolverError(f"{what}: {z.size} faces, expected nz+1 = {nz + 1}")
+    if not np.all(np.isfinite(z)):
+        raise SolverError(f"{what}: faces are not all finite")
+    if not np.all(np.diff(z) > 0):
+        raise SolverError(f"{what}: faces are not strictly increasing")
+    if abs(z[0]) > 1e-12 * lz or abs(z[-1] - lz) > 1e-9 * lz:
+        raise SolverError(f"{what}: faces span [{z[0]:.12g}, {z[-1]:.12g}], expected [0, lz = {lz:g}]")
+    return z
+
+
+def read_grid(path: str, nz: int | None = None, lz: float = 1.0) -> dict:
+    """Read a wall-normal grid: {zf (nz+1 faces), dzf (nz widths), zc (nz centres)}, float64.
+    path: CaNS's grid.bin (stream of dzc, dzf, zc, zf over k = 1..nz; zf[0] = 0 is implicit) or
+    grid.out (text rows 0, zf, zc, dzf, dzc over k = 0..nz+1): dzf and zc as CaNS has them (CaNS
+    sums zf and zc up from the widths, so diff(zf) need not equal its dzf to the last bit);
+    a field file of save_field (.h5, grid/zf and grid/dzf); a .npy or text file of the nz+1 faces
+    (dzf = diff(zf), zc the face midpoints). nz: the expected cell count (None: from the file)."""
+    name = os.path.basename(path)
+    if not os.path.isfile(path):
+        raise SolverError(f"grid file not found: {path}")
+    zc = dzf = None
+    try:
+        if path.endswith(".bin"):
+            raw = np.fromfile(path, dtype=np.float64)
+            n = raw.size // 4 if nz is None else nz
+            if n < 1 or raw.size != 4 * n:
+                raise SolverError(f"grid file {name}: {raw.size} float64 values, expected 4 nz = {4 * n} "
+                                  "(CaNS grid.bin: dzc, dzf, zc, zf over k = 1..nz)")
+            dzf, zc = raw[n:2 * n].copy(), raw[2 * n:3 * n].copy()
+            zf = np.concatenate([[0.0], raw[3 * n:]])
+        elif path.endswith((".h5", ".hdf5")):
+            import h5py
+            with h5py.File(path, "r") as h:
+                zf = np.asarray(h["grid/zf"], dtype=np.float64)
+                dzf = np.asarray(h["grid/dzf"], dtype=np.float64) if "grid/dzf" in h else None
+                zc = np.asarray(h["grid/zc"], dtype=np.float64) if "grid/zc" in h else None
+        elif path.endswith(".npy"):
+            zf = np.load(path, allow_pickle=False).astype(np.float64)
+        else:
+            a = np.loadtxt(path, dtype=np.float64, ndmin=2)
+            if a.shape[1] == 5:                          # CaNS grid.out, k = 0..nz+1
+                zf, zc, dzf = a[:-1, 1].copy(), a[1:-1, 2].copy(), a[1:-1, 3].copy()
+            elif a.shape[1] == 1 or a.shape[0] == 1:
+                zf = a.reshape(-1)
+            else:
+                raise SolverError(f"grid file {name}: {a.shape[0]}x{a.shape[1]} table; expected one face per "
+                                  "line or CaNS's grid.out (5 columns)")
+    except SolverError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise SolverError(f"unreadable grid file {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    if zf.ndim != 1:
+        raise SolverError(f"grid file {name}: expected a one-dimensional list of faces")
+    n = zf.size - 1 if nz is None else nz
+    zf = check_faces(zf, n, lz, f"grid file {name}")
+    for what, a in (("dzf", dzf), ("zc", zc)):
+        if a is not None and a.shape != (n,):
+            raise SolverError(f"grid file {name}: {what} has {a.size} values, expected nz = {n}")
+    if dzf is None:
+        dzf = np.diff(zf)
+    elif not (np.all(dzf > 0) and np.allclose(np.cumsum(dzf), zf[1:], rtol=0, atol=1e-12 * lz)):
+        raise SolverError(f"grid file {name}: cell widths dzf do not add up to the faces zf")
+    if zc is None:
+        zc = 0.5 * (zf[:-1] + zf[1:])
+    elif not np.allclose(zc, 0.5 * (zf[:-1] + zf[1:]), rtol=0, atol=1e-12 * lz):
+        raise SolverError(f"grid file {name}: cell centres zc are not midway between the faces")
+    return dict(zf=zf, dzf=dzf, zc=zc)
+
+
+def write_grid(path: str, grid: "Grid"):
+    """Write a grid as CaNS's grid.bin (dzc, dzf, zc, zf over k = 1..nz, float64 stream), which
+    read_grid (and Config.grid_file) reads back exactly."""
+    tmp = _atomic_path(path)
+    with open(tmp, "wb") as fh:
+        for a in (grid.dzc, grid.dzf, grid.zc, grid.zf[1:]):
+            fh.write(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    os.replace(tmp, path)
 
 
 def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
@@ -1015,6 +1145,9 @@ class Channel:
         # dominate dp/dx per step (the CaNS single-precision issue), so it is not counted.
         defect = st.ub - 1.0                             # U_b measured when this state was made
         u, v, w, p, ww = st.u, st.v, st.w, st.p, st.ww
+        cans = cfg.forcing == "cans"
+        if cans:                                         # the wall plane's mean, before u* may overwrite u
+            u0 = u[:, 0].mean(dim=(-2, -1), dtype=torch.float64)
         us, vs, ws, us_sum, rhs = self._pred(u, v, w, p, ww, *st.r, c, s["f1"], s["f2"], s["f12"], s["half"],
                                              s["cn"], not cfg.implicit_z, s["first"],
                                              self.fused_plane_sum or s["cn"] is not None, self.rhs_in_place)
@@ -1045,8 +1178,15 @@ class Channel:
                 vs = mm(Mu, vs, out[1])
                 ws = mm(Mw, ws, out[2])
             gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
-        # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
-        inc = (1.0 - ub) / s["gu_bulk"]                  # = f12 F
+        if cans:
+            # CaNS: f = 1 - <u*>, u* with the whole explicit z-diffusion D u, i.e. the predictor's u*
+            # (which holds half of it) plus the other half; the volume mean of D u is the wall term
+            # -2 nu <u_0> / (dzf_0 H) (the interior fluxes cancel, the symmetry plane has none)
+            ubs = (us_sum * self.dzf64).sum(-1) / (cfg.nx * cfg.ny * cfg.lz)
+            inc = 1.0 - (ubs - s["half"].double() * (2 * cfg.nu / (self.grid.dzf[0] * cfg.lz)) * u0)
+        else:
+            # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
+            inc = (1.0 - ub) / s["gu_bulk"]              # = f12 F
         # without u* in the state, the state's u is dead until the correction: the Poisson's scratch
         phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw), overwrite=True,
                                  scratch=None if us is u else u)
@@ -1057,7 +1197,7 @@ class Channel:
         del us, vs, ws, phi
         # U_b of the new state (in place: graph-safe)
         st.ub.copy_(self._bulk(u))
-        return inc + defect
+        return inc if cans else inc + defect            # CaNS counts all of f in dp/dx
 
     def _slab(self, lo: int, hi: int):
         """The per-flow state of flows lo..hi-1: views (contiguous: the batch dimension leads)."""
@@ -1310,6 +1450,7 @@ def save_field(path: str, flow: Channel, extra: dict | None = None, arrays: dict
             h.create_dataset(k, data=a.detach().cpu().numpy())   # the flow's own precision
         h.create_dataset("grid/zf", data=g.zf)
         h.create_dataset("grid/zc", data=g.zc)
+        h.create_dataset("grid/dzf", data=g.dzf)         # as the run used them (read_grid reads all three)
         h.attrs["config"] = json.dumps(dataclasses.asdict(flow.cfg))
         h.attrs["time"] = flow.t
         h.attrs["step"] = flow.nstep
@@ -1354,7 +1495,8 @@ def _write_xdmf(path: str, flow: Channel):
 
 
 def load_field(path: str) -> dict:
-    """Read an HDF5 field written by save_field: {u, v, w, p, ww, config, time, step}."""
+    """Read an HDF5 field written by save_field: {u, v, w, p, ww, config, time, step, run, grid};
+    grid: {zf, dzf, zc} of the run that wrote it (read_grid), also for files older than grid/dzf."""
     import h5py
     if not os.path.isfile(path):
         raise SolverError(f"field file not found: {path}")
@@ -1372,6 +1514,7 @@ def load_field(path: str) -> dict:
         raise SolverError(f"inconsistent field shapes in {path}")
     if out["ww"] is None:
         out["ww"] = np.zeros((shp[0], shp[2], shp[3]))
+    out["grid"] = read_grid(path, shp[1], float(out["config"].get("lz", 1.0)))
     return out
 
 
@@ -1481,6 +1624,8 @@ class RunArgs:
     dtype: str = "float32"       # float32 or float64
     nz: int = 0                  # override the preset's wall-normal cells (0: keep)
     gr: float = -1.0             # override the preset's stretching (-1: keep)
+    grid: str = ""               # explicit wall-normal grid file (Config.grid_file), e.g. CaNS's data/grid.bin
+    forcing: str = "exact"       # bulk forcing: exact (U_b = 1 to round-off) or cans (CaNS's f = 1 - <u*>)
     explicit_z: bool = False     # fully explicit diffusion instead of Crank-Nicolson in z
     poisson: str = "auto"        # auto, eig, sweep or thomas
     compile: bool = False        # torch.compile on the CPU too (on CUDA it is always on): ~3x faster after ~40 s
@@ -1505,6 +1650,10 @@ def _parse(argv=None) -> RunArgs:
         "dtype": "float32 or float64",
         "nz": "override the preset's wall-normal cell count (0 keeps it)",
         "gr": "override the preset's wall-normal stretching (-1 keeps it)",
+        "grid": "explicit wall-normal grid instead of the gr stretching: CaNS's grid.bin or grid.out, a field .h5 "
+                "of this solver, a .npy or a text file of the nz+1 faces; an --init or --resume field run on an "
+                "explicit grid keeps it unless --grid, --nz or --gr is given",
+        "forcing": "bulk forcing: exact (U_b held at 1 to round-off) or cans (CaNS's f = 1 - <u*>, U_b ~1e-10 off)",
         "explicit_z": "treat wall-normal diffusion explicitly (default: Crank-Nicolson)",
         "poisson": "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig (dense eigen-basis), "
                    "sweep (Thomas, compiled with the solver) or thomas (eager loop)",
@@ -1534,9 +1683,26 @@ def pick_device(name: str) -> str:
     return name
 
 
+def explicit_source(src: dict | None) -> bool:
+    """Whether a field file's config (load_field's 'config') ran on an explicit grid."""
+    return bool(src) and (bool(src.get("grid_file")) or src.get("zf") is not None)
+
+
+def carried_grid(a: RunArgs, cfg: Config, path: str, src: dict | None) -> Config:
+    """cfg on the grid of the field file at path when that file ran on an explicit grid and the
+    command line names no grid of its own (--grid, --nz, --gr): a restart keeps its grid."""
+    if explicit_source(src) and not (a.grid or a.nz or a.gr >= 0) and src["nz"] == cfg.nz:
+        return dataclasses.replace(cfg, grid_file=path, zf=None)
+    return cfg
+
+
+def same_grid(g: dict, grid: Grid) -> bool:
+    return g["zf"].size == grid.zf.size and bool(np.all(g["zf"] == grid.zf)) and bool(np.all(g["dzf"] == grid.dzf))
+
+
 def initial_flow(a: RunArgs, cfg: Config, device, dtype) -> Channel:
-    flow = Channel(cfg, batch=a.batch, device=device, dtype=dtype)
     if not a.init:
+        flow = Channel(cfg, batch=a.batch, device=device, dtype=dtype)
         flow.init_laminar(noise=0.3, vortices=0.3, seed=a.seed)
         return flow
     if a.init.endswith(".bin"):
@@ -1547,10 +1713,14 @@ def initial_flow(a: RunArgs, cfg: Config, device, dtype) -> Channel:
         nb = a.batch if f["u"].shape[0] >= a.batch and a.tile == (1, 1) else 1
         f = {k: (v[:nb] if nb > 1 else v[0]) if isinstance(v, np.ndarray) and v.ndim >= 3 else v
              for k, v in f.items()}
+        cfg = carried_grid(a, cfg, a.init, f.get("config"))
+    flow = Channel(cfg, batch=a.batch, device=device, dtype=dtype)
     src = f.get("config")
-    if src and (src["nz"] != cfg.nz or abs(src["gr"] - cfg.gr) > 1e-12 or abs(src["lz"] - cfg.lz) > 1e-12):
-        sc = Config(**{k: v for k, v in src.items() if k in {f.name for f in dataclasses.fields(Config)}})
-        f = regrid_z(f, Grid(sc), Grid(cfg))             # another wall-normal grid: interpolate
+    if src and (src["nz"] != cfg.nz or abs(src["lz"] - cfg.lz) > 1e-12
+                or (explicit_source(src) or flow.grid.explicit) and not same_grid(f["grid"], flow.grid)
+                or not (explicit_source(src) or flow.grid.explicit) and abs(src["gr"] - cfg.gr) > 1e-12):
+        sg = f["grid"]                                   # another wall-normal grid: interpolate
+        f = regrid_z(f, SimpleNamespace(zf=sg["zf"], zc=sg["zc"]), flow.grid)
     if a.tile != (1, 1):
         f = tile_field(f, a.tile[0], a.tile[1], noise=0.02, seed=a.seed)
     f["ww"] = np.zeros((cfg.ny, cfg.nx))              # an uncontrolled run
@@ -1570,15 +1740,22 @@ def main(argv=None):
         over["nz"] = a.nz
     if a.gr >= 0:
         over["gr"] = a.gr
+    if a.grid:
+        over["grid_file"] = a.grid
     if a.compile:
         over["compile"] = True
-    cfg = Config.preset(a.preset, implicit_z=not a.explicit_z, poisson=a.poisson, flow_chunk=a.flow_chunk, **over)
+    cfg = Config.preset(a.preset, implicit_z=not a.explicit_z, poisson=a.poisson, flow_chunk=a.flow_chunk,
+                        forcing=a.forcing, **over)
     os.makedirs(a.out, exist_ok=True)
     ckpt = os.path.join(a.out, "field.h5")
     run = {}
     if a.resume and os.path.isfile(ckpt):
         f = load_field(ckpt)
+        cfg = carried_grid(a, cfg, ckpt, f["config"])
         flow = Channel(cfg, batch=f["u"].shape[0], device=device, dtype=dtype)
+        if f["u"].shape[1] != cfg.nz or not same_grid(f["grid"], flow.grid):
+            raise SolverError(f"{ckpt} was run on another wall-normal grid than this run's "
+                              "(resume with the grid options it was started with)")
         flow.load_state(f, f["time"], f["step"])
         run = f["run"]
     else:

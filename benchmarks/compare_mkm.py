@@ -1,6 +1,6 @@
 """Compare solver.py statistics (profiles.npz + summary.json of an uncontrolled run) with the
 Moser-Kim-Mansour Re_tau=180 DNS: Re_tau, U+, rms and -<u'w'>+ profiles, the mean momentum
-balance. Writes a PNG and a JSON of the numbers.
+balance. Writes a PNG, a JSON of the numbers and a CSV of the profiles (write_csv).
 
     python benchmarks/compare_mkm.py runs/validate/mfu --out results/validation/mfu
 """
@@ -18,6 +18,27 @@ def load_mkm(ref):
     r = np.loadtxt(os.path.join(ref, "chan180.reystress"), comments="#")
     # MKM y is our z (wall-normal); R_vv is our <w'w'>, R_ww our <v'v'>, R_uv our <u'w'>
     return dict(zp=m[:, 1], U=m[:, 2], uu=r[:, 2], ww=r[:, 3], vv=r[:, 4], uw=r[:, 5])
+
+
+CSV_COLUMNS = ("member", "z_plus", "U_plus", "u_rms_plus", "v_rms_plus", "w_rms_plus", "minus_uw_plus")
+
+
+def write_csv(path, curves, run, summary):
+    """The profiles in wall units, one row per cell centre and member: z+, U+, u_rms+, v_rms+
+    (spanwise), w_rms+ (wall-normal), -<u'w'>+; '#' lines first: the run, its grid, u_tau and the
+    statistics window (the last stats_time time units of the run)."""
+    t_end, t_len = summary.get("sim_time"), summary.get("stats_time")
+    window = (f"t = {t_end - t_len:.3f} .. {t_end:.3f} of the run ({t_len:.3f} time units H/U_b)"
+              if t_end is not None and t_len is not None else "not recorded")
+    head = [f"profiles of {run}, grid {summary.get('grid')}, {summary.get('dtype', '?')}",
+            f"statistics window: {window}, {summary.get('stats_samples', '?')} samples",
+            "u_tau per member: " + ", ".join(f"{u:.8g}" for u in summary.get("u_tau", [])),
+            "wall units with each member's u_tau; v spanwise, w wall-normal, profiles at the cell centres"]
+    rows = [np.column_stack([np.full(len(c["zp"]), b), c["zp"], c["U"], c["uu"], c["vv"], c["ww"], -c["uw"]])
+            for b, c in enumerate(curves)]
+    with open(path, "w") as fh:
+        fh.write("".join(f"# {line}\n" for line in head) + ",".join(CSV_COLUMNS) + "\n")
+        np.savetxt(fh, np.concatenate(rows), delimiter=",", fmt=["%d"] + ["%.8e"] * (len(CSV_COLUMNS) - 1))
 
 
 def main():
@@ -78,6 +99,7 @@ def main():
     fig.tight_layout()
     os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
     fig.savefig(a.out + ".png", dpi=110)
+    write_csv(a.out + ".csv", res["curves"], a.run, s)
     res.pop("curves")
     with open(a.out + ".json", "w") as fh:
         json.dump(res, fh, indent=1)

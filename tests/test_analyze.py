@@ -290,3 +290,23 @@ def test_missing_folder_is_an_error(tmp_path):
     r = run(tmp_path / "nope")
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert r.stderr.strip().startswith("error:") and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_compare_mkm_profile_csv(tmp_path):
+    """benchmarks/compare_mkm.write_csv: the window in '#' lines, then z+, U+, the rms and
+    -<u'w'>+ per member, readable by the csv module."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import compare_mkm
+    zp = np.array([1.0, 5.0, 30.0])
+    curves = [dict(zp=zp * (1 + b), U=zp, uu=zp / 10, vv=zp / 20, ww=zp / 30, uw=-zp / 40) for b in range(2)]
+    summary = dict(grid=[64, 64, 100], dtype="float32", sim_time=250.0, stats_time=200.0, stats_samples=2353,
+                   u_tau=[0.063, 0.0625])
+    path = tmp_path / "mfu.csv"
+    compare_mkm.write_csv(str(path), curves, "runs/v/mfu", summary)
+    lines = path.read_text().splitlines()
+    head = [x for x in lines if x.startswith("#")]
+    assert any("t = 50.000 .. 250.000" in x and "200.000 time units" in x for x in head)
+    rows = list(csv.DictReader(x for x in lines if not x.startswith("#")))
+    assert list(rows[0]) == list(compare_mkm.CSV_COLUMNS) and len(rows) == 6
+    assert float(rows[4]["z_plus"]) == 10.0 and rows[4]["member"] == "1"
+    assert float(rows[2]["minus_uw_plus"]) == 0.75

@@ -650,3 +650,156 @@ def test_default_path_pinned_demo_20_steps():
         assert abs(float(a[5, 7, 11]) - pt) <= 1e-12 * abs(pt) + 1e-15, k
     assert abs(float(f.bulk_velocity()[0]) - 1.0) <= 1e-14
     assert abs(float(f.scalars()["tau_w"][0]) - 0.004206851585665289) <= 1e-12 * 0.0042
+
+
+# ---- CaNS interop: explicit grids, CaNS's bulk forcing, CaNS's own states --------------------
+CANS = os.path.join(ROOT, "tests", "data", "cans")
+CANS_FILES = ["grid.bin", "grid.out", "forcing.out"] + [f"{d}/fld_{k}.bin" for d in ("in", "step1", "step100") for k in "uvwp"]
+
+
+def cans_config(**over):
+    """The case of tests/data/cans (benchmarks/cans_reference.py, VALIDATION.md)."""
+    base = dict(lx=2.67, ly=0.8, nx=16, ny=16, nz=24, gr=1.5, re_b=2870.0, dt=0.0085, det_index=6,
+                grid_file=os.path.join(CANS, "grid.bin"), forcing="cans")
+    base.update(over)
+    return S.Config(**base)
+
+
+def cans_errors(flow, name):
+    """max |ours - CaNS| of u, v, w and of p up to a constant (the Neumann Poisson's free gauge)."""
+    r = S.read_cans(os.path.join(CANS, name, "fld_u.bin"), 16, 16, 24)
+    d = {k: getattr(flow, k)[0].numpy() - r[k] for k in "uvwp"}
+    d["p"] = d["p"] - d["p"].mean()
+    return {k: float(np.abs(v).max()) for k, v in d.items()}
+
+
+@pytest.mark.skipif(not all(os.path.isfile(os.path.join(CANS, f)) for f in CANS_FILES),
+                    reason="tests/data/cans lacks the CaNS reference states")
+def test_cans_reference_states_reproduced():
+    """Restart from CaNS's own files on CaNS's grid with CaNS's forcing: CaNS's next state, the
+    state 100 steps on and dp/dx of every step (measured: 2.2e-15 after 1 step, 1.1e-13 after 100,
+    dp/dx to 5.1e-13: dp/dx = -sum(f)/dt carries the round-off of 1 - <u*> times 1/dt)."""
+    ref = np.loadtxt(os.path.join(CANS, "forcing.out"), ndmin=2)   # time, dp/dx, dp/dy, dp/dz, U_b, V_b, W_b
+    flow = S.Channel(cans_config(), dtype=F64)
+    flow.load_state(S.read_cans(os.path.join(CANS, "in", "fld_u.bin"), 16, 16, 24))
+    flow.advance(1)
+    e1 = cans_errors(flow, "step1")
+    assert max(e1.values()) < 1e-14, e1
+    flow.advance(99)
+    e100 = cans_errors(flow, "step100")
+    assert max(e100.values()) < 5e-13, e100
+    log = flow.pop_log()
+    assert np.abs(log["dpdx"][:, 0].numpy() - ref[:, 1]).max() < 2e-12
+    assert np.abs(log["u_bulk"][:, 0].numpy() - ref[:, 4]).max() < 1e-13
+    assert abs(ref[-1, 4] - 1) > 1e-11                  # CaNS's forcing leaves U_b off 1; ours follows it
+    # either difference alone is far above round-off: today's gr grid, or the exact forcing
+    for over, floor in ((dict(grid_file=""), 1e-9), (dict(forcing="exact"), 1e-11)):
+        f = S.Channel(cans_config(**over), dtype=F64)
+        f.load_state(S.read_cans(os.path.join(CANS, "in", "fld_u.bin"), 16, 16, 24))
+        f.advance(1)
+        assert cans_errors(f, "step1")["u"] > floor, over
+
+
+def test_explicit_grid_equal_to_the_gr_grid_is_bitwise(tmp_path):
+    """The gr grid given as faces (zf), as a CaNS grid.bin, as a text file or as a field file
+    steps exactly like the default."""
+    cfg = small()
+    g = S.Grid(cfg)
+    S.write_grid(str(tmp_path / "grid.bin"), g)
+    np.savetxt(str(tmp_path / "faces.txt"), g.zf, fmt="%.17g")
+    ref = random_flow(cfg, seed=3)
+    S.save_field(str(tmp_path / "f.h5"), ref)
+    init = {k: getattr(ref, k).clone() for k in "uvwp"}
+    ref.advance(3)
+    for over in (dict(zf=tuple(g.zf)), dict(grid_file=str(tmp_path / "grid.bin")),
+                 dict(grid_file=str(tmp_path / "faces.txt")), dict(grid_file=str(tmp_path / "f.h5"))):
+        f = S.Channel(small(gr=0.7, **over), dtype=F64)      # gr is ignored
+        assert f.grid.explicit and np.array_equal(f.grid.dzf, g.dzf) and np.array_equal(f.grid.zf, g.zf)
+        f.load_state(init)
+        f.advance(3)
+        for k in "uvwp":
+            assert torch.equal(getattr(f, k), getattr(ref, k)), (over, k)
+
+
+def test_cans_grid_files_read_alike_and_bad_grids_refused(tmp_path):
+    if os.path.isfile(os.path.join(CANS, "grid.bin")):
+        a = S.read_grid(os.path.join(CANS, "grid.bin"), 24)
+        gr = S.Grid(cans_config(grid_file=""))
+        # CaNS's k/N in single precision: its gr grid is 3e-8 off ours
+        assert 1e-8 < np.abs(a["zf"] - gr.zf).max() < 1e-7
+        raw = np.fromfile(os.path.join(CANS, "grid.bin"))
+        assert np.array_equal(S.Grid(cans_config()).dzc, raw[:24])   # CaNS's dzc from its dzf
+        b = S.read_grid(os.path.join(CANS, "grid.out"))             # its text twin: the same digits
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+    cfg = small()
+    g = S.Grid(cfg)
+    np.save(str(tmp_path / "faces.npy"), g.zf)
+    assert np.array_equal(S.read_grid(str(tmp_path / "faces.npy"))["dzf"], g.dzf)
+    # grid.out as CaNS writes it: rows k = 0..nz+1 of 0, zf, zc, dzf, dzc
+    zc = np.r_[-0.5 * g.dzf[0], g.zc, g.zf[-1] + 0.5 * g.dzf[-1]]
+    rows = np.c_[np.zeros(cfg.nz + 2), np.r_[g.zf, g.zf[-1] + g.dzf[-1]], zc,
+                 np.r_[g.dzf[0], g.dzf, g.dzf[-1]], np.r_[g.dzf[0], g.dzc, g.dzc[-1]]]
+    np.savetxt(str(tmp_path / "grid.out"), rows, fmt="%.17g")
+    out = S.read_grid(str(tmp_path / "grid.out"), cfg.nz)
+    assert np.array_equal(out["dzf"], g.dzf) and np.array_equal(out["zf"], g.zf)
+    bad = {"missing.bin": None, "short.bin": np.zeros(10), "down.txt": g.zf[::-1],
+           "few.txt": g.zf[:-2], "long.txt": g.zf * 1.5}
+    msgs = {"missing.bin": "not found", "short.bin": "expected 4 nz", "down.txt": "strictly increasing",
+            "few.txt": "expected nz\\+1", "long.txt": "expected \\[0, lz"}
+    for name, arr in bad.items():
+        path = str(tmp_path / name)
+        if arr is not None:
+            (arr.tofile(path) if name.endswith(".bin") else np.savetxt(path, arr))
+        with pytest.raises(S.SolverError, match=msgs[name]) as e:
+            S.Grid(small(grid_file=path))
+        assert "\n" not in str(e.value)
+    (tmp_path / "junk.txt").write_text("a b c\n")
+    with pytest.raises(S.SolverError, match="unreadable grid file"):
+        S.read_grid(str(tmp_path / "junk.txt"))
+    with pytest.raises(S.SolverError, match="not both"):
+        small(zf=tuple(g.zf), grid_file=str(tmp_path / "faces.npy")).check()
+    with pytest.raises(S.SolverError, match="faces"):
+        small(zf=(0.0, 0.5, 1.0)).check()
+    with pytest.raises(S.SolverError, match="forcing"):
+        small(forcing="nope").check()
+
+
+def test_cans_forcing_leaves_ub_off_and_equals_exact_with_explicit_diffusion():
+    f = demo_steps(10, forcing="cans")
+    ub = f.pop_log()["u_bulk"][:, 0].numpy() - 1
+    assert 1e-12 < np.abs(ub).max() < 1e-9
+    g = demo_steps(10, forcing="exact")
+    assert np.abs(g.pop_log()["u_bulk"][:, 0].numpy() - 1).max() < 1e-14
+    cfg = small(implicit_z=False, dt=0.002)
+    a, b = random_flow(cfg, seed=2), random_flow(S.Config(**{**cfg.__dict__, "forcing": "cans"}), seed=2)
+    a.advance(5)
+    b.advance(5)
+    for k in "uvwp":
+        assert torch.allclose(getattr(a, k), getattr(b, k), rtol=0, atol=1e-14), k
+    assert torch.allclose(a.pop_log()["dpdx"], b.pop_log()["dpdx"], rtol=0, atol=1e-12)
+
+
+def test_restart_carries_its_explicit_grid(tmp_path):
+    """A field run on an explicit grid keeps it through --init and --resume; other grids are
+    interpolated onto the run's, a resume onto another grid is refused."""
+    cfg = S.Config.preset("demo")
+    zf = S.Grid(cfg).zf ** 1.1                           # a grid no gr gives
+    np.savetxt(str(tmp_path / "faces.txt"), zf, fmt="%.17g")
+    run = str(tmp_path / "run")
+    args = ["--preset", "demo", "--device", "cpu", "--dtype", "float64", "--time", "0.017",
+            "--save_every", "100", "--out", run]
+    assert S.main(args + ["--grid", str(tmp_path / "faces.txt"), "--forcing", "cans"]) == 0
+    fld = S.load_field(os.path.join(run, "field.h5"))
+    assert np.array_equal(fld["grid"]["zf"], zf) and fld["config"]["forcing"] == "cans"
+    a = S.RunArgs(preset="demo", init=os.path.join(run, "field.h5"))
+    flow = S.initial_flow(a, cfg, "cpu", F64)
+    assert np.array_equal(flow.grid.zf, zf) and np.array_equal(flow.grid.dzf, fld["grid"]["dzf"])
+    assert np.allclose(flow.u[0].numpy(), fld["u"][0], rtol=0, atol=1e-8)   # not interpolated (projected)
+    b = S.RunArgs(preset="demo", init=a.init, gr=1.5)    # a grid asked for: interpolated onto it
+    flow = S.initial_flow(b, S.Config.preset("demo", gr=1.5), "cpu", F64)
+    assert np.array_equal(flow.grid.zf, S.Grid(cfg).zf) and not np.allclose(flow.u[0].numpy(), fld["u"][0], rtol=0, atol=1e-4)
+    assert S.main(args + ["--resume", "--time", "0.034"]) == 0
+    fld2 = S.load_field(os.path.join(run, "field.h5"))
+    assert fld2["step"] == 4 and np.array_equal(fld2["grid"]["dzf"], fld["grid"]["dzf"])
+    with pytest.raises(S.SolverError, match="another wall-normal grid"):
+        S.main(args + ["--resume", "--time", "0.05", "--gr", "1.5"])
