@@ -41,6 +41,7 @@ import argparse
 import functools
 import math
 import os
+import re
 import time
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
@@ -53,7 +54,7 @@ from torch.serialization import get_unsafe_globals_in_checkpoint
 __all__ = [
     "PolicyConfig", "PolicyNet", "make_observation", "actions_to_wall", "get_flat", "set_flat",
     "param_breakdown", "GRUController", "Opposition", "ZeroController",
-    "Mixed", "actuate", "save_policy", "load_policy", "CheckpointError", "FORMAT",
+    "Mixed", "actuate", "save_policy", "load_policy", "read_checkpoint", "CheckpointError", "FORMAT",
 ]
 
 FORMAT = "gru-marl-policy-v1"
@@ -445,7 +446,26 @@ def save_policy(path, net, meta):
     os.replace(tmp, path)
 
 
-def _read(path, allow_pickle):
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def _first_line(e) -> str:
+    """The first non-empty line of an exception's message, without terminal escape codes."""
+    lines = [s.strip() for s in _ANSI.sub("", str(e)).splitlines() if s.strip()]
+    return lines[0] if lines else type(e).__name__
+
+
+def read_checkpoint(path, what="checkpoint", allow_pickle=False, pickle_hint="if you trust its source, load it "
+                    "with allow_pickle=True"):
+    """torch.load a file weights-only (map_location cpu), with one-line CheckpointErrors.
+
+    A missing file, a corrupt one and one that holds pickled Python objects are told apart.
+    The last is read only with allow_pickle (arbitrary code can run: trusted files only);
+    pickle_hint ends its message and names the way to allow it (a command line passes its
+    own flag; None: no way offered). torch's own advice is not repeated."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{what} not found: {path}")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
@@ -455,15 +475,15 @@ def _read(path, allow_pickle):
     except Exception:
         unsafe = []
     if not unsafe:
-        raise CheckpointError(f"cannot read policy checkpoint {path}: corrupt or not a torch file "
-                              f"({type(error).__name__})") from error
+        raise CheckpointError(f"cannot read {what} {path}: corrupt or not a torch file "
+                              f"({type(error).__name__})") from None
     if not allow_pickle:
-        raise CheckpointError(f"{path} contains pickled Python objects ({', '.join(unsafe)}); "
-                              "if you trust its source, load it with allow_pickle=True")
+        raise CheckpointError(f"{path} contains pickled Python objects ({', '.join(unsafe)})"
+                              + (f"; {pickle_hint}" if pickle_hint else "; only weights-only files are read"))
     try:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:
-        raise CheckpointError(f"cannot read policy checkpoint {path}: {type(e).__name__}: {e}") from e
+        raise CheckpointError(f"cannot read {what} {path}: {type(e).__name__}: {_first_line(e)}") from None
 
 
 def _reference_actor(ckpt):
@@ -474,7 +494,7 @@ def _reference_actor(ckpt):
     return None
 
 
-def load_policy(path, allow_pickle=False):
+def load_policy(path, allow_pickle=False, pickle_hint="if you trust its source, load it with allow_pickle=True"):
     """Load a policy -> (PolicyNet on CPU, meta dict).
 
     Reads this module's format (gru-marl-policy-v1) and the reference implementation's
@@ -482,14 +502,13 @@ def load_policy(path, allow_pickle=False):
     fc; bare or under 'actor_state_dict' / 'actor' / 'state_dict'). Its images are
     (span, stream) like ours, so weights are taken as they are. Reference keys that the
     network does not use are skipped and listed in meta['ignored_keys'].
-    allow_pickle: permit arbitrary pickled objects (unsafe for untrusted files).
+    allow_pickle: permit arbitrary pickled objects (unsafe for untrusted files); pickle_hint:
+    how the refusal says to permit them (read_checkpoint).
     Raises CheckpointError (a ValueError) with a one-line message when the file is missing,
     unreadable, of unknown layout, or its keys or shapes do not fit the network.
     """
+    ckpt = read_checkpoint(path, "policy checkpoint", allow_pickle, pickle_hint)
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise CheckpointError(f"policy checkpoint not found: {path}")
-    ckpt = _read(path, allow_pickle)
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{path}: expected a dict, found {type(ckpt).__name__}")
     if "format" in ckpt:

@@ -791,6 +791,7 @@ def sweep_options(cfg) -> dict:
 RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
 RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
 SCALARS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "cfl")
+HEALTH_EVERY = 50   # advance() checks the steps' scalars in groups of at most this many (on the device)
 
 
 class Channel:
@@ -920,7 +921,12 @@ class Channel:
         self._ub = torch.ones(batch, device=self.device, dtype=torch.float64)   # U_b of the state
         self._speed = torch.zeros(batch, device=self.device, dtype=dtype)
         self.t, self.nstep = 0.0, 0
+        # health, per flow, on the device: False from the first step whose scalars are not finite or
+        # whose CFL exceeds cfg.cfl_max (checked every step, read by the host only when asked);
+        # bad_time / bad_step: the time and step count at the end of that step (NaN / -1 while healthy)
         self.healthy = torch.ones(batch, dtype=torch.bool, device=self.device)
+        self.bad_time = torch.full((batch,), math.nan, dtype=torch.float64, device=self.device)
+        self.bad_step = torch.full((batch,), -1, dtype=torch.int64, device=self.device)
         self.record = True
         self._log: list[torch.Tensor] = []
         self._graph = None
@@ -1093,7 +1099,10 @@ class Channel:
         self._scal.copy_(torch.stack([dpdx, tau, wp, ke, self._ub, cfl], dim=1))
 
     def advance(self, nsteps: int = 1):
-        """Advance every flow by nsteps fixed steps with the current wall field."""
+        """Advance every flow by nsteps fixed steps with the current wall field. Every step's
+        scalars are checked on the device (healthy, bad_time, bad_step); nothing here waits
+        for the GPU."""
+        t0, n0, steps = self.t, self.nstep, []
         for _ in range(nsteps):
             if self.use_graph:
                 self._graph_step()
@@ -1101,10 +1110,25 @@ class Channel:
                 self._step_impl()
             self.t += self.cfg.dt
             self.nstep += 1
+            steps.append(self._scal.clone())            # the log's copy, checked below
             if self.record:
-                self._log.append(self._scal.clone())
+                self._log.append(steps[-1])
             self.stats.maybe_accumulate()
-        self.healthy &= torch.isfinite(self._scal).all(dim=1) & (self._scal[:, 5] <= self.cfg.cfl_max)
+            if len(steps) == HEALTH_EVERY:              # a few small kernels per HEALTH_EVERY steps
+                self._check_health(torch.stack(steps), t0, n0)
+                t0, n0, steps = self.t, self.nstep, []
+        if steps:
+            self._check_health(torch.stack(steps), t0, n0)
+
+    def _check_health(self, scal, t0: float, n0: int):
+        """scal: (n, B, len(SCALARS)) of the steps n0+1 .. n0+n just taken (from time t0)."""
+        ok = torch.isfinite(scal).all(dim=2) & (scal[:, :, 5] <= self.cfg.cfl_max)   # (n, B)
+        first = (~ok).to(torch.int8).argmax(dim=0)      # the first bad step of each flow (0 if none)
+        new = self.healthy & ~ok.all(dim=0)
+        k = first.to(torch.int64) + 1
+        self.bad_step.copy_(torch.where(new, n0 + k, self.bad_step))
+        self.bad_time.copy_(torch.where(new, t0 + k.double() * self.cfg.dt, self.bad_time))
+        self.healthy &= ~new
 
     def _graph_step(self):
         if self._graph is None:
@@ -1231,6 +1255,9 @@ class Channel:
         else:
             self.ww.zero_()                             # a state without a wall field: uncontrolled
         self.t, self.nstep = float(t), int(nstep)
+        self.healthy.fill_(True)                        # a new state: its health is its own
+        self.bad_time.fill_(math.nan)
+        self.bad_step.fill_(-1)
         self.refresh()
 
 
@@ -1465,6 +1492,125 @@ def tile_field(fields: dict, ty: int, tx: int, noise: float = 0.0, seed: int = 0
 
 
 # ----------------------------------------------------------------------------------
+# Command-line helpers (also used by refine_es.py and evaluate.py)
+# ----------------------------------------------------------------------------------
+class ArgParser(argparse.ArgumentParser):
+    """argparse that reports a bad command line as one line on stderr, 'error: ...', status 2."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
+def number(kind=float, lo=None, hi=None, above=False, keep=None):
+    """An argparse type: a finite int or float, >= lo (> lo with above=True) and <= hi; `keep`
+    is a sentinel value accepted as it is (e.g. -1 = keep the preset's)."""
+    what = "an integer" if kind is int else "a number"
+
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if keep is not None and v == keep:
+            return v
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{text!r}: must be finite")
+        bounds = ([f"> {lo:g}" if above else f">= {lo:g}"] if lo is not None else []) + \
+                 ([f"<= {hi:g}"] if hi is not None else [])
+        if (lo is not None and (v < lo or (above and v == lo))) or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{text} is out of range: must be {' and '.join(bounds)}"
+                                             + (f" (or {keep:g})" if keep is not None else ""))
+        return v
+    parse.__name__ = kind.__name__                     # argparse names the type in its messages
+    return parse
+
+
+def device_name(text):
+    """An argparse type: auto, cpu, cuda or cuda:N."""
+    t = text.strip().lower()
+    if t in ("auto", "cpu", "cuda") or (t.startswith("cuda:") and t[5:].isdigit()):
+        return t
+    raise argparse.ArgumentTypeError(f"{text!r}: choose auto, cpu, cuda or cuda:N")
+
+
+def new_dirs(path) -> list:
+    """The folders that os.makedirs(path) would create, deepest first (for discard_new_dirs)."""
+    out, p = [], os.path.abspath(path)
+    while not os.path.exists(p):
+        out.append(p)
+        parent = os.path.dirname(p)
+        if parent == p:
+            break
+        p = parent
+    return out
+
+
+def discard_new_dirs(dirs):
+    """Remove the folders of new_dirs that are still empty (a run that failed before writing)."""
+    for d in dirs:
+        try:
+            os.rmdir(d)
+        except OSError:
+            break
+
+
+def claim_run_folder(path, outputs, resume, overwrite, state, other="another --out"):
+    """Check a run's output folder before anything is written there.
+
+    outputs: the file names (glob patterns) a run of this script leaves in the folder; state:
+    the one --resume continues from. A folder holding any of them is refused unless --resume
+    (its state must exist) or --overwrite (they are removed, so no stale file outlives the new
+    run). Returns the files to remove (when overwriting); raises SolverError with a one-line
+    message."""
+    import glob
+    if resume and overwrite:
+        raise SolverError("--resume and --overwrite exclude each other")
+    if resume:
+        if not os.path.isfile(os.path.join(path, state)):
+            raise SolverError(f"--resume: no {os.path.join(path, state)} to continue "
+                              "(leave out --resume to start a new run)")
+        return []
+    found = sorted({os.path.basename(f) for pat in outputs for f in glob.glob(os.path.join(glob.escape(path), pat))})
+    if found and not overwrite:
+        shown = ", ".join(found[:4]) + (", ..." if len(found) > 4 else "")
+        cont = "--resume to continue it, " if os.path.isfile(os.path.join(path, state)) else ""
+        raise SolverError(f"{path} holds a previous run ({shown}): pass {cont}--overwrite to replace it, "
+                          f"or choose {other}")
+    return found                                        # the caller removes them once its inputs are good
+
+
+def project_path(path: str) -> str:
+    """A path as results record it: relative to the project when inside it, else relative to the
+    working directory when inside that, else the path as given when relative, else its last
+    component (a run's name): no absolute machine paths in results."""
+    if not path:
+        return path
+    full = os.path.abspath(path)
+    for base in (os.path.dirname(os.path.abspath(__file__)), os.getcwd()):
+        if os.path.commonpath([full, base]) == base:
+            return os.path.relpath(full, base)
+    return path if not os.path.isabs(path) else os.path.basename(full.rstrip(os.sep))
+
+
+def strict_json(x):
+    """x with every non-finite float as None (NaN and inf are not JSON) and numpy scalars as
+    Python ones; write with json.dump(..., allow_nan=False)."""
+    if isinstance(x, dict):
+        return {k: strict_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [strict_json(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return strict_json(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+# ----------------------------------------------------------------------------------
 # Command line: spin up an uncontrolled channel and gather statistics
 # ----------------------------------------------------------------------------------
 @dataclass
@@ -1482,55 +1628,75 @@ class RunArgs:
     nz: int = 0                  # override the preset's wall-normal cells (0: keep)
     gr: float = -1.0             # override the preset's stretching (-1: keep)
     explicit_z: bool = False     # fully explicit diffusion instead of Crank-Nicolson in z
-    poisson: str = "auto"        # auto, eig, sweep or thomas
+    poisson: str = "auto"        # auto, eig, sweep, thomas or scan
     compile: bool = False        # torch.compile on the CPU too (on CUDA it is always on): ~3x faster after ~40 s
     flow_chunk: int = 0          # flows stepped together (0 = auto: one at a time on CUDA for paper-size grids)
     save_every: float = 50.0     # write field.h5 every this many time units (resumable)
-    resume: bool = False         # continue from OUT/field.h5 if present
+    resume: bool = False         # continue from OUT/field.h5 (an error if it is absent)
+    overwrite: bool = False      # replace the run already in OUT
+
+
+# what a run leaves in its folder (claim_run_folder); field.h5 is the state --resume continues
+RUN_OUTPUTS = ("field.h5", "field.h5.xmf", "field.h5.coords.h5", "summary.json", "profiles.npz")
 
 
 def _parse(argv=None) -> RunArgs:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = ArgParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     helps = {
         "preset": "grid preset: paper (256x256x100), mfu (64x64x100) or demo (32x32x48)",
-        "time": "simulated time units to run",
+        "time": "simulated time units to run (the total, counted from the initial field, when resuming)",
         "stats_from": "time (in this run) from which statistics are accumulated; -1 = half-way",
         "out": "output folder; writes summary.json, field.h5 (+.xmf), profiles.npz",
         "init": "initial field: empty = laminar + trip; an .h5 from this solver; or a CaNS fld.bin",
         "tile": "tile the initial field TY TX times in y and x (mfu onto paper: 4 4)",
         "batch": "number of independent flows advanced together in one tensor",
         "seed": "seed of the transition trip",
-        "device": "cuda, cpu or auto (cuda when available)",
+        "device": "cuda, cuda:N, cpu or auto (cuda when available)",
         "dtype": "float32 or float64",
-        "nz": "override the preset's wall-normal cell count (0 keeps it)",
-        "gr": "override the preset's wall-normal stretching (-1 keeps it)",
+        "nz": "override the preset's wall-normal cell count (>= 4; 0 keeps it)",
+        "gr": "override the preset's wall-normal stretching (>= 0, 0 = uniform; -1 keeps it)",
         "explicit_z": "treat wall-normal diffusion explicitly (default: Crank-Nicolson)",
         "poisson": "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig (dense eigen-basis), "
-                   "sweep (Thomas, compiled with the solver) or thomas (eager loop)",
+                   "sweep (Thomas, compiled with the solver), thomas (eager loop) or scan (associative scans)",
         "compile": "torch.compile the stencils on the CPU as well (always on with CUDA); pays off after a few "
                    "hundred steps",
         "flow_chunk": "flows per pass of the step's kernels, the batch stepped slab after slab; 0 = auto (one flow "
                       "at a time for grids of >= 2^22 points on CUDA, else the whole batch)",
         "save_every": "time units between restart files",
-        "resume": "continue from OUT/field.h5 if it exists",
+        "resume": "continue from OUT/field.h5 (an error if there is none)",
+        "overwrite": "start afresh in an OUT that holds a previous run, removing its files",
     }
+    kinds = dict(
+        preset=dict(choices=tuple(PRESETS)), time=dict(type=number(float, lo=0, above=True)),
+        stats_from=dict(type=number(float, lo=0, keep=-1.0)), batch=dict(type=number(int, lo=1)),
+        seed=dict(type=number(int)), device=dict(type=device_name), dtype=dict(choices=("float32", "float64")),
+        nz=dict(type=number(int, lo=4, keep=0)), gr=dict(type=number(float, lo=0, keep=-1.0)),
+        poisson=dict(choices=("auto", "eig", "sweep", "thomas", "scan")), flow_chunk=dict(type=number(int, lo=0)),
+        save_every=dict(type=number(float, lo=0, above=True)))
     for f in dataclasses.fields(RunArgs):
         if f.type in ("bool", bool):
             ap.add_argument("--" + f.name, action="store_true", help=helps[f.name])
         elif f.name == "tile":
-            ap.add_argument("--tile", type=int, nargs=2, default=(1, 1), help=helps["tile"])
+            ap.add_argument("--tile", type=number(int, lo=1), nargs=2, default=(1, 1), metavar=("TY", "TX"),
+                            help=helps["tile"])
         else:
-            typ = {"float": float, "int": int, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
-            ap.add_argument("--" + f.name, type=typ, default=f.default, help=helps[f.name])
-    return RunArgs(**vars(ap.parse_args(argv)))
+            ap.add_argument("--" + f.name, **kinds.get(f.name, dict(type=str)), default=f.default, help=helps[f.name])
+    a = RunArgs(**vars(ap.parse_args(argv)))
+    a.tile = tuple(a.tile)
+    if a.stats_from >= 0 and a.stats_from > a.time:
+        ap.error(f"--stats_from {a.stats_from:g} is after the end of the run (--time {a.time:g}): "
+                 "no statistics would be gathered")
+    return a
 
 
 def pick_device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise SolverError("--device cuda requested but CUDA is not available")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise SolverError(f"--device {name} requested but CUDA is not available")
+        if ":" in name and int(name.split(":")[1]) >= torch.cuda.device_count():
+            raise SolverError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
     return name
 
 
@@ -1562,28 +1728,48 @@ def initial_flow(a: RunArgs, cfg: Config, device, dtype) -> Channel:
 
 def main(argv=None):
     a = _parse(argv)
+    made = new_dirs(a.out)
+    try:
+        return _run(a)
+    finally:
+        discard_new_dirs(made)                          # only if still empty: a run that failed first
+
+
+def _run(a: RunArgs) -> int:
     from tqdm import tqdm
     device = pick_device(a.device)
     dtype = {"float32": torch.float32, "float64": torch.float64}[a.dtype]
     over = {}
     if a.nz:
         over["nz"] = a.nz
-    if a.gr >= 0:
+    if a.gr != -1:
         over["gr"] = a.gr
     if a.compile:
         over["compile"] = True
     cfg = Config.preset(a.preset, implicit_z=not a.explicit_z, poisson=a.poisson, flow_chunk=a.flow_chunk, **over)
-    os.makedirs(a.out, exist_ok=True)
+    cfg.check()
+    if a.tile != (1, 1) and not a.init:
+        raise SolverError("--tile needs an --init field to tile")
+    if a.init and not a.resume and not a.init.endswith(".bin") and not os.path.isfile(a.init):
+        raise SolverError(f"field file not found: {a.init}")
     ckpt = os.path.join(a.out, "field.h5")
+    stale = claim_run_folder(a.out, RUN_OUTPUTS, a.resume, a.overwrite, "field.h5")
     run = {}
-    if a.resume and os.path.isfile(ckpt):
+    if a.resume:
         f = load_field(ckpt)
         flow = Channel(cfg, batch=f["u"].shape[0], device=device, dtype=dtype)
         flow.load_state(f, f["time"], f["step"])
         run = f["run"]
+        if not run:
+            raise SolverError(f"{ckpt} holds a field but no run accumulators: not a restart file of this script")
     else:
         flow = initial_flow(a, cfg, device, dtype)
+    for name in stale:                                  # --overwrite: the inputs are good, the old run goes
+        os.remove(os.path.join(a.out, name))
+    os.makedirs(a.out, exist_ok=True)
     nsteps = int(round(a.time / cfg.dt))
+    if flow.nstep > nsteps:
+        raise SolverError(f"{ckpt} is at t={flow.t:.3f}, past --time {a.time:g}: give the total time to reach")
     stats_step = nsteps // 2 if a.stats_from < 0 else int(round(a.stats_from / cfg.dt))
     save_n = max(1, int(round(a.save_every / cfg.dt)))
     flow.record = True
@@ -1596,13 +1782,19 @@ def main(argv=None):
         flow.stats.start(every=10)
         flow.stats.sum.copy_(dev64("stats_sum"))
         flow.stats.n = int(run["stats_n"])
+    saved_t = flow.t if a.resume else None
     bar = tqdm(total=nsteps, initial=min(done, nsteps), desc=f"{a.preset} B={flow.B}", unit="step")
+    # The host looks at the flows every `per_check` steps: at most HEALTH_EVERY (50 steps, one actuation
+    # interval), fewer when steps are slow, so that the bar moves every ~2 s. Health itself is checked
+    # on the device at every step (Channel.advance); this is where it is read.
+    per_check, target_s = 1, 2.0
     while flow.nstep < nsteps:
         if flow.nstep >= stats_step and not flow.stats.on:
             flow.stats.start(every=10)
-        chunk = min(save_n - flow.nstep % save_n, nsteps - flow.nstep)
+        chunk = min(per_check, save_n - flow.nstep % save_n, nsteps - flow.nstep)
         if flow.nstep < stats_step:                     # stop at the start of the statistics
             chunk = min(chunk, stats_step - flow.nstep)
+        tc = time.time()
         flow.advance(chunk)
         log = flow.pop_log()["dpdx"]                     # (chunk, B)
         win = log[max(0, stats_step - (flow.nstep - chunk)):]  # steps inside the stats window
@@ -1610,19 +1802,26 @@ def main(argv=None):
         n_all += log.shape[0]
         dpdx_sum += win.sum(0)
         n_dpdx += win.shape[0]
-        bar.update(chunk)
         s = flow.scalars()
-        re_tau = float(torch.sqrt(torch.clamp(s["tau_w"].mean(), min=0)) / cfg.nu)
-        bar.set_postfix(t=f"{flow.t:.1f}", dpdx=f"{float(s['dpdx'].mean()):.5f}", re_tau=f"{re_tau:.1f}",
-                        cfl=f"{float(s['cfl'].max()):.2f}")
-        if not bool(flow.healthy.all()):
+        host = torch.stack([s["dpdx"].mean(), s["tau_w"].mean(), s["cfl"].max(),
+                            flow.healthy.all().double()]).tolist()   # the one wait for the device
+        per_check = max(1, min(HEALTH_EVERY, int(target_s * chunk / max(time.time() - tc, 1e-9))))
+        bar.update(chunk)
+        bar.set_postfix(t=f"{flow.t:.1f}", dpdx=f"{host[0]:.5f}", re_tau=f"{math.sqrt(max(host[1], 0)) / cfg.nu:.1f}",
+                        cfl=f"{host[2]:.2f}")
+        if host[3] < 0.5:
             bar.close()
-            print(f"error: flow(s) {torch.nonzero(~flow.healthy).flatten().tolist()} became unstable "
-                  f"(NaN or CFL > {cfg.cfl_max}) at t={flow.t:.2f}", file=sys.stderr)
+            bad = ~flow.healthy
+            since = f"; {ckpt} holds t={saved_t:.2f}" if saved_t is not None else ""
+            print(f"error: flow(s) {torch.nonzero(bad).flatten().tolist()} became unstable (NaN or CFL > "
+                  f"{cfg.cfl_max}) at t={float(flow.bad_time[bad].min()):.3f} (step {int(flow.bad_step[bad].min())})"
+                  f"{since}", file=sys.stderr)
             return 2
-        save_field(ckpt, flow, arrays=dict(dpdx_sum=dpdx_sum, dpdx_all=dpdx_all, n_dpdx=n_dpdx, n_all=n_all,
-                                           stats_sum=flow.stats.sum, stats_n=flow.stats.n,
-                                           stats_on=int(flow.stats.on)))
+        if flow.nstep % save_n == 0 or flow.nstep == nsteps:
+            save_field(ckpt, flow, arrays=dict(dpdx_sum=dpdx_sum, dpdx_all=dpdx_all, n_dpdx=n_dpdx, n_all=n_all,
+                                               stats_sum=flow.stats.sum, stats_n=flow.stats.n,
+                                               stats_on=int(flow.stats.on)))
+            saved_t = flow.t
     bar.close()
     if flow.device.type == "cuda":
         torch.cuda.synchronize()
@@ -1644,11 +1843,13 @@ def main(argv=None):
         with open(tmp, "wb") as fh:                     # a handle: savez would append .npz
             np.savez(fh, zc=flow.grid.zc, zf=flow.grid.zf, nu=cfg.nu, u_tau=u_tau, **pr)
         os.replace(tmp, os.path.join(a.out, "profiles.npz"))
+    summary = strict_json(summary)
     tmp = _atomic_path(os.path.join(a.out, "summary.json"))
     with open(tmp, "w") as fh:
-        json.dump(summary, fh, indent=2)
+        json.dump(summary, fh, indent=2, allow_nan=False)
     os.replace(tmp, os.path.join(a.out, "summary.json"))
-    print(json.dumps({k: v for k, v in summary.items() if k not in ("bulk_velocity", "max_divergence")}))
+    print(json.dumps({k: v for k, v in summary.items() if k not in ("bulk_velocity", "max_divergence")},
+                     allow_nan=False))
     return 0
 
 
@@ -1658,3 +1859,6 @@ if __name__ == "__main__":
     except SolverError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted: the last restart file in --out continues with --resume", file=sys.stderr)
+        sys.exit(130)

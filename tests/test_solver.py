@@ -1,5 +1,6 @@
 """Physics tests of solver.py on small CPU grids (float64 unless stated)."""
 import json
+import math
 import os
 import subprocess
 import sys
@@ -417,6 +418,60 @@ def test_unstable_member_is_flagged_and_others_unaffected():
     assert f.healthy.tolist() == [True, False, True]
     assert torch.allclose(f.u[2], ref.u[0], atol=1e-13, rtol=0)
     assert torch.isfinite(f.u[0]).all()
+
+
+@pytest.mark.parametrize("record", [True, False])
+def test_health_is_checked_every_step_and_dates_the_first_bad_one(record):
+    """A NaN that appears at step 31 of a 120-step advance is dated there (not at the call's end, nor
+    at the host's next look); the other member stays healthy; a new state is healthy again."""
+    cfg = small()
+    f = random_flow(cfg, batch=2, seed=4)
+    f.record = record
+    f.advance(30)
+    assert f.healthy.tolist() == [True, True] and f.bad_step.tolist() == [-1, -1]
+    f.u[1, 3, 2, 2] = float("nan")                      # member 1 goes bad in its 31st step
+    f.advance(120)
+    assert f.healthy.tolist() == [True, False]
+    assert f.bad_step.tolist() == [-1, 31]
+    assert math.isnan(float(f.bad_time[0])) and float(f.bad_time[1]) == pytest.approx(31 * cfg.dt, abs=1e-12)
+    f.advance(60)                                       # the date of the first bad step stays
+    assert f.bad_step.tolist() == [-1, 31]
+    f.load_state({k: getattr(f, k)[0].clone() for k in "uvwp"})
+    assert f.healthy.tolist() == [True, True] and f.bad_step.tolist() == [-1, -1]
+
+
+def test_cli_reports_a_blow_up_at_its_step_and_keeps_no_restart_of_it(tmp_path):
+    """The CLI reads the health every few steps: a field that is bad from the start is reported at
+    step 1, one line, exit 2, and nothing is written (the run folder is not left behind)."""
+    f = S.Channel(S.Config.preset("demo"), batch=1, dtype=torch.float32)
+    f.init_laminar(noise=0.3, seed=0)
+    f.w[0, 5, 3, 3] = float("inf")
+    S.save_field(str(tmp_path / "bad.h5"), f)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
+                        "--time", "2", "--save_every", "1", "--init", str(tmp_path / "bad.h5"), "--out", str(out)],
+                       capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 2, r.stderr
+    err = [ln for ln in r.stderr.replace("\r", "\n").splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "became unstable" in err[0] and "(step 1)" in err[0], r.stderr
+    assert not out.exists()
+
+
+def test_cli_refuses_a_previous_run_unless_resumed_or_overwritten(tmp_path):
+    out = tmp_path / "run"
+    base = [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
+            "--time", "0.034", "--out", str(out)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    assert subprocess.run(base, capture_output=True, env=env).returncode == 0
+    first = json.load(open(out / "summary.json"))
+    r = subprocess.run(base, capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "--overwrite" in r.stderr, r.stderr
+    assert json.load(open(out / "summary.json")) == first     # untouched
+    r = subprocess.run(base[:-4] + ["--time", "0.068", "--out", str(out), "--resume"], capture_output=True,
+                       text=True, env=env)
+    assert r.returncode == 0 and json.load(open(out / "summary.json"))["steps"] == 8, r.stderr
+    r = subprocess.run(base + ["--overwrite"], capture_output=True, text=True, env=env)
+    assert r.returncode == 0 and json.load(open(out / "summary.json"))["steps"] == 4, r.stderr
 
 
 def test_explicit_and_implicit_diffusion_agree_for_small_dt():
