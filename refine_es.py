@@ -13,6 +13,7 @@ settling, then 70 scored actuations (29.75 time units) of 50 solver steps each.
     torchrun --nnodes 2 --nproc_per_node 8 --rdzv_backend c10d --rdzv_endpoint HOST:29500 \\
         refine_es.py --preset paper                                         # 2 nodes
     python refine_es.py --preset paper --resume           # continue runs/NAME after a kill
+    python refine_es.py --preset paper --overwrite        # start runs/NAME afresh (else it is refused)
 
 On one GPU the candidates run side by side in the solver's batch dimension (chunks of
 --chunk), with one population-batched policy forward per actuation. Under torchrun each
@@ -20,6 +21,9 @@ rank evaluates a slice of the population; the noise is regenerated from seeds on
 rank, so only fitness scalars travel, and the result equals the single-process run.
 Outputs under runs/NAME/: es_log.jsonl (one line per candidate), es_summary.json,
 es_curve.png, policy checkpoints (mean, best, deployed) and es_state.pt (resume).
+Generations are numbered from 1 in all of them and on the screen. A generation in which no
+candidate is valid (every one blew up or tripped the relaminarisation guard) stops the run
+with an error: it has no gradient, and nothing of it is deployed.
 """
 from __future__ import annotations
 
@@ -71,7 +75,8 @@ class Args:
     device: str = "auto"          # cuda, cpu or auto
     dtype: str = "float32"        # solver and policy precision
     grid: str = ""                # override the preset grid 'NX,NY,NZ' (tests, studies)
-    resume: bool = False          # continue from runs/NAME/es_state.pt
+    resume: bool = False          # continue from runs/NAME/es_state.pt (an error if it is absent)
+    overwrite: bool = False       # start afresh in a runs/NAME that holds a previous run
     allow_pickle: bool = False    # allow checkpoints that need arbitrary unpickling (trusted files only)
 
 
@@ -104,36 +109,57 @@ HELP = {
     "reset_every": "zero the GRU hidden state every K actuations (0: never); the reference implementation uses 16",
     "chunk": "candidates per solver batch on one device (0: all of this rank's candidates at once)",
     "seed": "base seed; perturbation k of generation g is drawn from seed (seed, g, k)",
-    "device": "cuda, cpu or auto",
+    "device": "cuda, cpu or auto (under torchrun each rank takes its LOCAL_RANK's GPU)",
     "dtype": "float32 or float64",
     "grid": "override the preset grid as NX,NY,NZ",
-    "resume": "continue from runs/NAME/es_state.pt (same seed and device give the same result)",
+    "resume": "continue from runs/NAME/es_state.pt (same seed and device give the same result; an error if "
+              "there is none)",
+    "overwrite": "start afresh in a runs/NAME that holds a previous run, removing its files",
     "allow_pickle": "load checkpoints that need arbitrary unpickling (only for files you trust)",
 }
 
 
+class ESError(Exception):
+    """Bad input or a failed run: one line on stderr ('error: ...'), exit status 2."""
+
+
+def grid_arg(text):
+    """--grid NX,NY,NZ: three positive integers ('' keeps the preset's grid)."""
+    if not text:
+        return ""
+    parts = [p.strip() for p in text.split(",")] if text.strip() else []
+    if len(parts) != 3 or not all(p.isdigit() and int(p) > 0 for p in parts):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NX,NY,NZ, three positive integers (e.g. 32,32,48)")
+    return ",".join(parts)
+
+
+num = S.number
+KINDS = dict(
+    preset=dict(choices=("auto", *S.PRESETS)), pairs=dict(type=num(int, lo=1)), population=dict(type=num(int, lo=0)),
+    sigma=dict(type=num(float, lo=0, above=True)), lr=dict(type=num(float, lo=0, above=True)),
+    l2=dict(type=num(float, lo=0)), generations=dict(type=num(int, lo=1)), settle=dict(type=num(int, lo=0)),
+    score=dict(type=num(int, lo=2)), steps_per_action=dict(type=num(int, lo=1)),
+    objective=dict(choices=("dr", "net_saving")), lam_t=dict(type=num(float, lo=0)), lam_s=dict(type=num(float, lo=0)),
+    lam_0=dict(type=num(float, lo=0)), lam_e=dict(type=num(float, lo=0)), tolerance=dict(type=num(float, lo=0)),
+    guard_rms=dict(type=num(float, lo=0)), guard_dr=dict(type=num(float)), reset_every=dict(type=num(int, lo=0)),
+    chunk=dict(type=num(int, lo=0)), seed=dict(type=num(int)), device=dict(choices=("auto", "cpu", "cuda")),
+    dtype=dict(choices=("float32", "float64")), grid=dict(type=grid_arg))
+
+
 def parse_args(argv=None) -> Args:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = S.ArgParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(Args):
         if f.type in ("bool", bool):
             ap.add_argument("--" + f.name, action="store_true", help=HELP[f.name])
         else:
-            typ = {"int": int, "float": float, "str": str}[f.type]
-            ap.add_argument("--" + f.name, type=typ, default=f.default, help=HELP[f.name])
+            ap.add_argument("--" + f.name, **KINDS.get(f.name, dict(type=str)), default=f.default, help=HELP[f.name])
     a = Args(**vars(ap.parse_args(argv)))
     if a.population:
         if a.population % 2 or a.population < 2:
-            raise SystemExit(f"error: --population {a.population} must be even and >= 2 (mirrored pairs)")
+            ap.error(f"--population {a.population} must be even and >= 2 (mirrored pairs)")
         a.pairs = a.population // 2
-    if a.pairs < 1:
-        raise SystemExit("error: --pairs must be >= 1 (the population is 2 x pairs, mirrored)")
-    if a.sigma <= 0 or a.lr <= 0:
-        raise SystemExit("error: --sigma and --lr must be positive")
-    if a.score < 2 or a.settle < 0 or a.steps_per_action < 1 or a.generations < 1:
-        raise SystemExit("error: need --score >= 2, --settle >= 0, --steps_per_action >= 1, --generations >= 1")
-    if a.objective not in ("dr", "net_saving"):
-        raise SystemExit(f"error: --objective {a.objective}: choose dr or net_saving")
+    if a.resume and a.overwrite:
+        ap.error("--resume and --overwrite exclude each other")
     return a
 
 
@@ -194,7 +220,9 @@ class Evaluator:
             if j == 1:                                   # time the warm actuations only
                 sync()
                 t1 = time.time()
-            ww, act, log = P.actuate(flow, ctrl, a.steps_per_action)
+            # check=False: the controllers are mean-free by construction, and the check would stop the
+            # whole run at a blown-up member's NaN wall field (that member is flagged by flow.healthy)
+            ww, act, log = P.actuate(flow, ctrl, a.steps_per_action, check=False)
             scored = j >= a.settle
             if scored:
                 acc["dpdx"] += log["dpdx"].mean(0)
@@ -217,6 +245,7 @@ class Evaluator:
         self.sec_per_actuation = (time.time() - t1) / max(1, a.settle + a.score - 1)
         out = {k: v / (n_last if k.endswith("_last") else a.score) for k, v in acc.items()}
         out["healthy"] = flow.healthy.clone() & torch.isfinite(out["dpdx"])
+        out["bad_time"] = flow.bad_time.clone()          # episode time of the first bad step (NaN: none)
         return out
 
 
@@ -232,18 +261,15 @@ def fitness_from_scores(s: dict, ref: dict, a: Args) -> dict:
     fit = dr - pen if a.objective == "dr" else net
     return dict(fitness=fit, dr=dr, penalty=pen, net_saving=net, guard=guard,
                 **{k: s[k] for k in ("pen_t", "pen_s", "pen_0", "pen_e", "wall_power", "ke_flux")},
-                healthy=s["healthy"])
+                healthy=s["healthy"], bad_time=s["bad_time"])
 
 
 # ----------------------------------------------------------------------------------
 # Set-up helpers: device, distributed, inputs
 # ----------------------------------------------------------------------------------
-def setup_distributed(a: Args):
+def setup_distributed(want_cuda: bool):
     """(rank, world, device): torchrun sets WORLD_SIZE; NCCL on GPUs, gloo on CPUs."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    want_cuda = a.device == "cuda" or (a.device == "auto" and torch.cuda.is_available())
-    if a.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("error: --device cuda requested but CUDA is not available")
     if world > 1:
         dist.init_process_group("nccl" if want_cuda else "gloo")
         rank = dist.get_rank()
@@ -255,10 +281,10 @@ def setup_distributed(a: Args):
     return 0, 1, torch.device("cuda" if want_cuda else "cpu")
 
 
-def resolve_preset(a: Args, device) -> tuple[str, str]:
+def resolve_preset(a: Args, on_cuda: bool) -> tuple[str, str]:
     if a.preset != "auto":
         return a.preset, ""
-    if device.type == "cuda":
+    if on_cuda:
         return "paper", "CUDA available: the paper's set-up (preset paper)"
     return "demo", ("no CUDA: the CPU demo (preset demo: 2 pairs, 3 generations, 2 + 6 actuations, sigma 0.1); "
                     "pass --preset paper on a GPU for the paper's set-up")
@@ -266,28 +292,60 @@ def resolve_preset(a: Args, device) -> tuple[str, str]:
 
 def load_init(path: str, cfg, a: Args) -> dict:
     if not os.path.isfile(path):
-        raise SystemExit(f"error: initial field not found: {path} (make one with solver.py, see README)")
-    try:
-        f = S.load_field(path)
-    except S.SolverError as e:
-        raise SystemExit(f"error: {e}")
+        raise ESError(f"initial field not found: {path} (make one with solver.py, see README)")
+    f = S.load_field(path)
     shp = (cfg.nz, cfg.ny, cfg.nx)
     if f["u"].shape[1:] != shp:
-        raise SystemExit(f"error: {path} holds a {f['u'].shape[1:]} field, the grid is {shp}")
+        raise ESError(f"{path} holds a {f['u'].shape[1:]} field, the grid is {shp}")
     return {k: torch.as_tensor(np.asarray(f[k][0])) for k in ("u", "v", "w", "p")}
+
+
+PICKLE_HINT = "if you trust its source, pass --allow_pickle"
 
 
 def load_warm_start(path: str, a: Args, demo: bool):
     if not os.path.isfile(path) and demo:
         torch.manual_seed(a.seed)
         net = P.PolicyNet()                              # seeded random initialisation
-        return net, {"warm_start": "random (seed %d): %s absent" % (a.seed, path)}
-    try:
-        net, meta = P.load_policy(path, allow_pickle=a.allow_pickle)
-    except P.CheckpointError as e:
-        raise SystemExit(f"error: {e}")
+        return net, {"warm_start": "random (seed %d): %s absent" % (a.seed, S.project_path(path))}
+    net, meta = P.load_policy(path, allow_pickle=a.allow_pickle, pickle_hint=PICKLE_HINT)
     # the warm start's own metadata, prefixed so it cannot collide with this stage's keys
-    return net, {"warm_start": path, **{f"warm_{k}": v for k, v in meta.items() if isinstance(v, (str, int, float))}}
+    return net, {"warm_start": S.project_path(path),
+                 **{f"warm_{k}": v for k, v in meta.items() if isinstance(v, (str, int, float))}}
+
+
+# what a run leaves in runs/NAME (a folder holding any of them is a previous run's); es_state.pt resumes
+ES_OUTPUTS = ("es_state.pt", "es_state.pt.tmp", "es_log.jsonl", "es_summary.json", "es_curve.png",
+              "policy_mean.pt", "policy_best.pt", "policy_deployed.pt")
+STATE_KEYS = ("mean", "adam", "history", "records", "means", "ref", "generation")
+# settings a resumed run must share with the run it continues (--generations may grow)
+SAME_ON_RESUME = ("pairs", "sigma", "lr", "l2", "seed", "objective", "settle", "score", "steps_per_action",
+                  "lam_t", "lam_s", "lam_0", "lam_e", "reset_every", "grid", "dtype")
+
+
+def load_es_state(path: str, a: Args, d: int) -> dict:
+    """es_state.pt, checked: its keys, the size of its mean, the settings it was made with."""
+    st = P.read_checkpoint(path, "ES state", a.allow_pickle, PICKLE_HINT)
+    missing = [k for k in STATE_KEYS if not isinstance(st, dict) or k not in st]
+    if missing:
+        raise ESError(f"{path} is not a refine_es.py state: missing {', '.join(missing)}")
+    if not torch.is_tensor(st["mean"]) or st["mean"].numel() != d:
+        n = st["mean"].numel() if torch.is_tensor(st["mean"]) else type(st["mean"]).__name__
+        raise ESError(f"{path}: its mean has {n} parameters, the policy {d}")
+    g = st["generation"]
+    if not isinstance(g, int) or g < 0 or len(st["means"]) != g or len(st["history"]) != g:
+        raise ESError(f"{path}: inconsistent state (generation {g}, {len(st['means'])} means, "
+                      f"{len(st['history'])} history entries)")
+    saved = st.get("args") if isinstance(st.get("args"), dict) else {}
+    diff = [f"--{k} {saved[k]} (given {getattr(a, k)})" for k in SAME_ON_RESUME
+            if k in saved and saved[k] != getattr(a, k)]
+    if diff:
+        raise ESError(f"{path} was made with other settings: {'; '.join(diff)}; resume with those, "
+                      "or start another --name")
+    if g and min(r["generation"] for r in st["records"]) == 0:   # an earlier 0-based state: number from 1
+        for r in st["records"] + st["history"]:
+            r["generation"] += 1
+    return st
 
 
 def atomic_write(path: str, text: str):
@@ -301,18 +359,42 @@ def plot_curve(out: str, hist: list):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    g = [h["generation"] + 1 for h in hist]
-    fig, ax = plt.subplots(figsize=(5, 3.4))
-    ax.plot(g, [h["best_fitness"] for h in hist], "o-", color="#CC3311", label="best fitness")
-    ax.plot(g, [h["mean_dr"] for h in hist], "s--", color="#0077BB", label="population-mean DR")
+    from matplotlib.ticker import MaxNLocator
+    g = [h["generation"] for h in hist]
+    pct = lambda k: [100 * h[k] if h[k] is not None and math.isfinite(h[k]) else math.nan for h in hist]
+    fig, ax = plt.subplots(figsize=(5, 3.4), layout="constrained")
+    ax.plot(g, pct("best_fitness"), "o-", color="#CC3311", label="best fitness")
+    ax.plot(g, pct("mean_dr"), "s--", color="#0077BB", label="population-mean DR")
+    ax.axhline(0.0, color="0.6", lw=0.6, zorder=0)
     ax.set_xlabel("generation")
-    ax.set_ylabel("fitness / DR")
-    ax.legend(frameon=False)
-    fig.tight_layout()
+    ax.set_ylabel("fitness, DR (%)")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlim(min(g) - 0.5, max(g) + 0.5)
+    fig.legend(loc="outside upper center", ncol=2, frameon=False)   # above the axes, never on the data
     tmp = os.path.join(out, "es_curve.tmp.png")
     fig.savefig(tmp, dpi=130)
     plt.close(fig)
     os.replace(tmp, os.path.join(out, "es_curve.png"))
+
+
+def _here(path: str) -> str:
+    """A path for a command to type in the working directory: relative when inside it."""
+    full = os.path.abspath(path)
+    cwd = os.getcwd()
+    return os.path.relpath(full, cwd) if os.path.commonpath([full, cwd]) == cwd else full
+
+
+def next_command(preset: str, cfg, init_path: str, out: str) -> str:
+    """The evaluate.py command that takes the deployed policy on to the four-case comparison."""
+    cmd = ["python", _here(os.path.join(ROOT, "evaluate.py")), "--domain", preset, "--init", _here(init_path),
+           "--es", _here(os.path.join(out, "policy_deployed.pt"))]
+    base = S.Config.preset(preset)
+    for k in ("nx", "ny", "nz", "det_index"):
+        if getattr(cfg, k) != getattr(base, k):
+            cmd += [f"--{k.replace('_', '-')}", str(getattr(cfg, k))]
+    if preset == "demo":                                # the short CPU windows of evaluate.py's own demo
+        cmd += ["--device", "cpu", "--window-learnt", "4.25", "--window-baseline", "2.125", "--block-min", "0.5"]
+    return " ".join(cmd + ["--out", _here(os.path.join("runs", "eval_" + os.path.basename(out)))])
 
 
 # ----------------------------------------------------------------------------------
@@ -320,8 +402,21 @@ def plot_curve(out: str, hist: list):
 # ----------------------------------------------------------------------------------
 def main(argv=None):
     a = parse_args(argv)
-    rank, world, device = setup_distributed(a)
-    preset, why = resolve_preset(a, device)
+    try:
+        return run(a, argv)
+    except (ESError, S.SolverError, P.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def run(a: Args, argv=None) -> int:
+    if a.device == "cuda" and not torch.cuda.is_available():
+        raise ESError("--device cuda requested but CUDA is not available")
+    want_cuda = a.device == "cuda" or (a.device == "auto" and torch.cuda.is_available())
+    preset, why = resolve_preset(a, want_cuda)
     if a.preset == "auto" and preset == "demo":          # a newcomer's first run: small and quick
         given = {t.split("=")[0][2:] for t in (sys.argv[1:] if argv is None else argv) if t.startswith("--")}
         for k, v in dict(pairs=2, generations=3, settle=2, score=6, sigma=0.1).items():
@@ -331,47 +426,63 @@ def main(argv=None):
     over = {}
     if a.grid:
         nx, ny, nz = (int(v) for v in a.grid.split(","))
-        over = dict(nx=nx, ny=ny, nz=nz, det_index=min(S.PRESETS[preset]["det_index"], nz - 1))
-    try:
-        cfg = S.Config.preset(preset, **over)
-        cfg.check()
-    except S.SolverError as e:
-        raise SystemExit(f"error: {e}")
+        over = dict(nx=nx, ny=ny, nz=nz, det_index=min(S.PRESETS[preset]["det_index"], max(1, nz - 1)))
+    cfg = S.Config.preset(preset, **over)
+    cfg.check()
     if cfg.nx % 4 or cfg.ny % 4:
-        raise SystemExit(f"error: the 4-cell patch does not divide the {cfg.nx}x{cfg.ny} wall grid")
+        raise ESError(f"the 4-cell patch does not divide the {cfg.nx}x{cfg.ny} wall grid")
     name = a.name or f"es_{preset}_{a.objective}_seed{a.seed}"
     out = os.path.join("runs", name)
-    os.makedirs(out, exist_ok=True)
-    log = (lambda *m: print(*m, flush=True)) if rank == 0 else (lambda *m: None)
-    if why:
-        log(why)
     init_path = a.init or (os.path.join(ROOT, "data", "demo_field.h5") if preset == "demo"
                            else os.path.join("runs", "fields", f"{preset}_field.h5"))
     warm_path = a.warm_start or os.path.join(ROOT, "policies", "gru_marl_mfu.pt")
+    # every input is checked before anything is written (or any process group is formed)
     fields = load_init(init_path, cfg, a)
     net, warm_meta = load_warm_start(warm_path, a, demo=preset == "demo" and not a.warm_start)
-    log(f"warm start: {warm_meta['warm_start']}")
     m0 = P.get_flat(net).double()
+    d = m0.numel()
+    state_path = os.path.join(out, "es_state.pt")
+    stale = S.claim_run_folder(out, ES_OUTPUTS, a.resume, a.overwrite, "es_state.pt", other="another --name")
+    st = load_es_state(state_path, a, d) if a.resume else None
+
+    rank, world, device = setup_distributed(want_cuda)
+    made = S.new_dirs(out)
+    try:
+        if rank == 0:
+            for f in stale:                              # --overwrite: nothing of the old run outlives it
+                os.remove(os.path.join(out, f))
+        os.makedirs(out, exist_ok=True)
+        return _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_meta, m0, out,
+                       init_path, st)
+    finally:
+        S.discard_new_dirs(made)                         # only if nothing was written
+
+
+def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_meta, m0, out, init_path, st):
+    log = (lambda *m: print(*m, flush=True)) if rank == 0 else (lambda *m: None)
+    if why:
+        log(why)
+    log(f"warm start: {warm_meta['warm_start']}")
     d = m0.numel()
     pop = 2 * a.pairs
     mine = list(range(rank, pop, world))                 # this rank's candidates
     chunk = a.chunk or len(mine)
     state_path = os.path.join(out, "es_state.pt")
 
-    # state: mean, Adam, generation, history; everything else is regenerated from seeds
+    # state: mean, Adam, generation, history; everything else is regenerated from seeds.
+    # Generations are numbered from 1 everywhere (log, files, plot); gi = generation - 1 seeds the noise.
     mean = m0.clone().requires_grad_(True)
     opt = torch.optim.Adam([mean], lr=a.lr)
     hist, records, means, ref, gen0 = [], [], [], None, 0
-    if a.resume and os.path.isfile(state_path):
-        try:
-            st = torch.load(state_path, weights_only=True)
-        except Exception as e:
-            raise SystemExit(f"error: cannot read {state_path}: {str(e).splitlines()[0]}")
+    if st is not None:
         with torch.no_grad():
             mean.copy_(st["mean"])
-        opt.load_state_dict(st["adam"])
+        try:
+            opt.load_state_dict(st["adam"])
+        except (KeyError, ValueError, TypeError) as e:
+            raise ESError(f"{state_path}: unreadable optimiser state ({type(e).__name__})") from None
         hist, records, means, ref, gen0 = st["history"], st["records"], st["means"], st["ref"], st["generation"]
-        log(f"resumed {state_path} at generation {gen0}")
+        log(f"resumed {state_path} after generation {gen0}")
 
     # the uncontrolled reference over the same window from the same state (measured once)
     if ref is None:
@@ -387,6 +498,9 @@ def main(argv=None):
         if world > 1:
             dist.broadcast(vec, 0)
         ref = dict(dpdx=float(vec[0]), dpdx_last=float(vec[1]), urms_last=float(vec[2]))
+        if not all(math.isfinite(v) for v in ref.values()) or ref["dpdx"] >= 0:
+            raise ESError(f"the uncontrolled reference episode is not a turbulent channel (dp/dx = {ref['dpdx']:.3g}): "
+                          "check the initial field")
         log(f"reference (uncontrolled, same initial field and window): dpdx = {ref['dpdx']:.6f}, "
             f"u' rms at z_d = {ref['urms_last']:.4f} ({time.time() - t0:.1f} s)")
     reft = {k: torch.tensor(v, dtype=torch.float64, device=device) for k, v in ref.items()}
@@ -394,14 +508,15 @@ def main(argv=None):
     from tqdm import tqdm
     evaluators = {}
     cols = ("fitness", "dr", "penalty", "net_saving", "guard", "healthy", "pen_t", "pen_s", "pen_0",
-            "pen_e", "wall_power", "ke_flux")
-    for gen in range(gen0, a.generations):
+            "pen_e", "wall_power", "ke_flux", "bad_time")
+    for gi in range(gen0, a.generations):
+        gen = gi + 1
         t0 = time.time()
         m = mean.detach().clone()
-        xis = [noise(a.seed, gen, k, d) for k in range(a.pairs)]
+        xis = [noise(a.seed, gi, k, d) for k in range(a.pairs)]
         thetas = [m + (1 if i % 2 == 0 else -1) * a.sigma * xis[i // 2] for i in range(pop)]
         table = torch.zeros(pop, len(cols), dtype=torch.float64, device=device)
-        bar = tqdm(total=len(mine) * (a.settle + a.score), desc=f"gen {gen + 1}/{a.generations}",
+        bar = tqdm(total=len(mine) * (a.settle + a.score), desc=f"gen {gen}/{a.generations}",
                    unit="act", disable=rank != 0, leave=False)
         for c0 in range(0, len(mine), chunk):
             idx = mine[c0:c0 + chunk]
@@ -424,74 +539,87 @@ def main(argv=None):
         # a candidate that blew up or heads for laminar gets the worst rank
         fit = table[:, 0].clone()
         bad = ~(table[:, 5] > 0.5) | (table[:, 4] > 0.5) | ~torch.isfinite(fit)
-        good = fit[~bad]
-        floor = (good.min() if good.numel() else torch.tensor(0.0)) - 1.0
-        fit[bad] = floor - torch.arange(int(bad.sum()), dtype=torch.float64)
         for r in rec:
             if not r["healthy"] or not math.isfinite(r["fitness"]):
-                log(f"  candidate {r['index']} of generation {gen + 1}: NaN or CFL blow-up, given the worst rank")
+                when = f" at t = {r['bad_time']:.2f} of its episode" if math.isfinite(r["bad_time"]) else ""
+                log(f"  candidate {r['index']} of generation {gen}: NaN or CFL blow-up{when}, given the worst rank")
             elif r["guard"]:
-                log(f"  candidate {r['index']} of generation {gen + 1}: relaminarisation guard, given the worst rank")
+                log(f"  candidate {r['index']} of generation {gen}: relaminarisation guard, given the worst rank")
+        ok = [r for r in rec if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])]
+        if not ok:
+            kept = f"{state_path} still holds generation {gi}" if gi else "nothing was saved"
+            raise ESError(f"generation {gen}: no valid candidate (all {pop} blew up or tripped the relaminarisation "
+                          f"guard), so there is no gradient; {kept} (a smaller --sigma may help)")
+        good = fit[~bad]
+        fit[bad] = good.min() - 1.0 - torch.arange(int(bad.sum()), dtype=torch.float64)
         g = es_gradient(fit, xis, a.sigma)
         opt.zero_grad()
         mean.grad = -(g - a.l2 * mean.detach())          # ascent with L2 decay, as a loss gradient
         opt.step()
         means.append(m)
         records.extend(rec)
-        ok = [r for r in rec if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])]
-        hist.append(dict(generation=gen, best_fitness=max((r["fitness"] for r in ok), default=float("nan")),
-                         mean_dr=float(np.mean([r["dr"] for r in ok])) if ok else float("nan"),
-                         mean_fitness=float(np.mean([r["fitness"] for r in ok])) if ok else float("nan"),
-                         mean_penalty=float(np.mean([r["penalty"] for r in ok])) if ok else float("nan"),
+        hist.append(dict(generation=gen, best_fitness=max(r["fitness"] for r in ok),
+                         mean_dr=float(np.mean([r["dr"] for r in ok])),
+                         mean_fitness=float(np.mean([r["fitness"] for r in ok])),
+                         mean_penalty=float(np.mean([r["penalty"] for r in ok])),
                          n_flagged=pop - len(ok), seconds=time.time() - t0,
                          sec_per_actuation=sum(e.sec_per_actuation for e in evaluators.values())))
         if rank == 0:
             torch.save(dict(mean=mean.detach().clone(), adam=opt.state_dict(), history=hist, records=records,
-                            means=means, ref=ref, generation=gen + 1, args=dataclasses.asdict(a)),
+                            means=means, ref=ref, generation=gen, args=dataclasses.asdict(a)),
                        state_path + ".tmp")
             os.replace(state_path + ".tmp", state_path)
-            write_outputs(out, a, cfg, preset, hist, records, means, mean.detach(), net, warm_meta, ref, d)
+            write_outputs(out, a, cfg, preset, hist, records, means, mean.detach(), net, warm_meta, ref, d, init_path)
         h = hist[-1]
-        log(f"generation {gen + 1}: best fitness {h['best_fitness']:.4f}, mean DR {h['mean_dr']:.4f}, "
+        log(f"generation {gen}: best fitness {h['best_fitness']:.4f}, mean DR {h['mean_dr']:.4f}, "
             f"mean penalty {h['mean_penalty']:.4f}, {h['n_flagged']} flagged, {h['seconds']:.1f} s "
             f"({h['sec_per_actuation']:.3f} s per actuation of all {len(mine)} candidates)")
     if rank == 0:
-        s = json.load(open(os.path.join(out, "es_summary.json")))
+        with open(os.path.join(out, "es_summary.json")) as fh:
+            s = json.load(fh)
+        dep = s["deployed"]
         log(json.dumps({k: s[k] for k in ("best_fitness", "mean_dr")}))
-        log(f"deployed: generation {s['deployed']['generation'] + 1}, candidate {s['deployed']['index']}, "
-            f"fitness {s['deployed']['fitness']:.4f}, penalty {s['deployed']['penalty']:.4f} -> {out}")
-    if world > 1:
-        dist.destroy_process_group()
+        log(f"deployed: generation {dep['generation']}, candidate {dep['index']}, fitness {dep['fitness']:.4f}, "
+            f"DR {100 * dep['dr']:.2f}%, penalty {dep['penalty']:.4f}")
+        log(f"outputs in {out}: es_summary.json (per-generation fitness and DR, the deployed candidate), "
+            "es_curve.png (the refinement curve), es_log.jsonl (every candidate), policy_deployed.pt (the controller "
+            "to evaluate), policy_best.pt, policy_mean.pt, es_state.pt (for --resume)")
+        log(f"next: {next_command(preset, cfg, init_path, out)}")
     return 0
 
 
-def write_outputs(out, a, cfg, preset, hist, records, means, mean, net, warm_meta, ref, d):
+def write_outputs(out, a, cfg, preset, hist, records, means, mean, net, warm_meta, ref, d, init_path):
     """es_log.jsonl, es_summary.json, es_curve.png and the mean/best/deployed policies."""
-    atomic_write(os.path.join(out, "es_log.jsonl"), "".join(json.dumps(r) + "\n" for r in records))
+    atomic_write(os.path.join(out, "es_log.jsonl"),
+                 "".join(json.dumps(S.strict_json(r), allow_nan=False) + "\n" for r in records))
     ok = [r for r in records if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])]
-    best = max(ok, key=lambda r: r["fitness"]) if ok else records[0]
+    best = max(ok, key=lambda r: r["fitness"])           # every generation has a valid candidate
     near = [r for r in ok if r["fitness"] >= best["fitness"] - a.tolerance] or [best]
     deployed = min(near, key=lambda r: r["penalty"])
 
     def theta(r):
-        xi = noise(a.seed, r["generation"], r["pair"], d)
-        return means[r["generation"]] + (1 if r["sign"] == "+" else -1) * a.sigma * xi
+        xi = noise(a.seed, r["generation"] - 1, r["pair"], d)
+        return means[r["generation"] - 1] + (1 if r["sign"] == "+" else -1) * a.sigma * xi
 
+    command = " ".join([S.project_path(sys.argv[0])] + sys.argv[1:])
     meta = dict(stage="refine_es", preset=preset, objective=a.objective, grid=f"{cfg.nx}x{cfg.ny}x{cfg.nz}",
-                generations=len(hist), command=" ".join(sys.argv), **warm_meta)
+                generations=len(hist), command=command, **warm_meta)
     for tag, vec, extra in (("mean", mean, {}), ("best", theta(best), dict(fitness=best["fitness"])),
                             ("deployed", theta(deployed), dict(fitness=deployed["fitness"], dr=deployed["dr"],
-                                                               penalty=deployed["penalty"]))):
+                                                               penalty=deployed["penalty"], generation=deployed["generation"]))):
         P.set_flat(net, vec.float())
         P.save_policy(os.path.join(out, f"policy_{tag}.pt"), net, {**meta, **extra, "which": tag})
-    summary = dict(preset=preset, objective=a.objective, args=dataclasses.asdict(a), reference=ref,
+    args = dataclasses.asdict(a)
+    args.update(init=S.project_path(a.init), warm_start=S.project_path(a.warm_start))
+    summary = dict(preset=preset, objective=a.objective, args=args, init=S.project_path(init_path),
+                   warm_start=warm_meta["warm_start"], generation_numbering="from 1", reference=ref,
                    best_fitness=[h["best_fitness"] for h in hist], mean_dr=[h["mean_dr"] for h in hist],
                    mean_fitness=[h["mean_fitness"] for h in hist], mean_penalty=[h["mean_penalty"] for h in hist],
-                   seconds=[h["seconds"] for h in hist],
+                   n_flagged=[h["n_flagged"] for h in hist], seconds=[h["seconds"] for h in hist],
                    best={k: best[k] for k in ("generation", "index", "fitness", "dr", "penalty", "net_saving")},
                    deployed={k: deployed[k] for k in ("generation", "index", "fitness", "dr", "penalty",
                                                        "net_saving", "wall_power")})
-    atomic_write(os.path.join(out, "es_summary.json"), json.dumps(summary, indent=1))
+    atomic_write(os.path.join(out, "es_summary.json"), json.dumps(S.strict_json(summary), indent=1, allow_nan=False))
     plot_curve(out, hist)
 
 

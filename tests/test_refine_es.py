@@ -141,12 +141,85 @@ def test_nan_candidate_gets_worst_rank_and_run_goes_on(tiny_field, monkeypatch, 
     monkeypatch.setattr(R, "fitness_from_scores", poisoned)
     assert R.main(es_cmd(d, "nan")[2:]) == 0
     assert "NaN or CFL blow-up" in capsys.readouterr().out
-    s = json.load(open(d / "runs" / "nan" / "es_summary.json"))
-    assert all(v == v for v in s["best_fitness"])        # the NaN never wins
+    s = strict(d / "runs" / "nan" / "es_summary.json")
+    assert all(v is not None for v in s["best_fitness"])   # the NaN never wins
+    assert strict(d / "runs" / "nan" / "es_log.jsonl")[0]["fitness"] is None
+
+
+def strict(path):
+    """Parse a JSON file refusing NaN / Infinity, as a strict reader does."""
+    def bad(c):
+        raise ValueError(f"{path}: {c} is not JSON")
+    with open(path) as fh:
+        text = fh.read()
+    return [json.loads(x, parse_constant=bad) for x in text.splitlines()] if str(path).endswith(".jsonl") \
+        else json.loads(text, parse_constant=bad)
+
+
+def test_flow_blown_up_mid_episode_gets_worst_rank_and_run_goes_on(tiny_field, monkeypatch, capsys):
+    """Candidate 0's wall field turns NaN at its second actuation: its flow blows up there, it is
+    dated, ranked last and logged as null, and the others' episodes and the run go on."""
+    import policy as P
+    d = tiny_field
+    monkeypatch.chdir(d)
+    real = P.GRUController.act
+    calls = []
+
+    def act(self, u_d, w_d, *args, **kw):
+        ww, a = real(self, u_d, w_d, *args, **kw)
+        calls.append(1)
+        if len(calls) == 2:                             # the second actuation of the population
+            ww = ww.clone()
+            ww[0] = float("nan")
+        return ww, a
+
+    monkeypatch.setattr(P.GRUController, "act", act)
+    assert R.main(es_cmd(d, "blowup", gens=1)[2:]) == 0
+    out = capsys.readouterr().out
+    assert "candidate 0 of generation 1: NaN or CFL blow-up at t = 0.04" in out, out
+    log = strict(d / "runs" / "blowup" / "es_log.jsonl")
+    assert log[0]["bad_time"] == pytest.approx(5 * 0.0085)   # the first step of its second actuation
+    assert not log[0]["healthy"] and log[0]["fitness"] is None and all(r["healthy"] for r in log[1:])
+    s = strict(d / "runs" / "blowup" / "es_summary.json")
+    assert s["deployed"]["index"] != 0 and s["deployed"]["generation"] == 1 and s["n_flagged"] == [1]
+
+
+def test_generation_without_a_valid_candidate_is_an_error(tiny_field, monkeypatch, capsys):
+    d = tiny_field
+    monkeypatch.chdir(d)
+    real = R.fitness_from_scores
+
+    def poisoned(s, ref, a):
+        out = real(s, ref, a)
+        out["fitness"] = out["fitness"] * float("nan")
+        return out
+
+    monkeypatch.setattr(R, "fitness_from_scores", poisoned)
+    assert R.main(es_cmd(d, "none_valid", gens=1)[2:]) == 2
+    err = [x for x in capsys.readouterr().err.replace("\r", "\n").splitlines() if x.startswith("error")]
+    assert len(err) == 1 and err[0].startswith("error: generation 1: no valid candidate"), err
+    assert not (d / "runs" / "none_valid").exists()      # no deployed policy, no summary, no folder
+
+
+def test_one_numbering_of_generations_and_strict_json(tiny_field):
+    d = tiny_field
+    r = run(es_cmd(d, "numbering", gens=2), d)
+    s = strict(d / "runs" / "numbering" / "es_summary.json")
+    log = strict(d / "runs" / "numbering" / "es_log.jsonl")
+    assert sorted({x["generation"] for x in log}) == [1, 2]
+    dep = s["deployed"]
+    assert f"deployed: generation {dep['generation']}, candidate {dep['index']}," in r.stdout
+    assert "es_curve.png" in r.stdout and "es_summary.json" in r.stdout
+    nxt = [ln for ln in r.stdout.splitlines() if ln.startswith("next: python")]
+    assert len(nxt) == 1 and "evaluate.py --domain demo" in nxt[0] and "--nx 16 --ny 16 --nz 12" in nxt[0]
+    assert "runs/numbering/policy_deployed.pt" in nxt[0]
+    # the deployed policy is the logged candidate it names
+    _, meta = __import__("policy").load_policy(str(d / "runs" / "numbering" / "policy_deployed.pt"))
+    assert meta["generation"] == dep["generation"] and meta["fitness"] == dep["fitness"]
 
 
 @pytest.mark.parametrize("extra,msg", [(["--population", "5"], "must be even"),
-                                       (["--sigma", "0"], "must be positive"),
+                                       (["--sigma", "0"], "must be > 0"),
                                        (["--warm_start", "nope.pt"], "not found")])
 def test_bad_arguments(tiny_field, extra, msg):
     r = subprocess.run(es_cmd(tiny_field, "bad", *extra), cwd=tiny_field, env=ENV, capture_output=True,
