@@ -19,6 +19,7 @@ Launch:
     python evaluate.py --domain mfu --init runs/fields/mfu_field.h5 --out runs/eval_mfu
     # a run cut short (wall-clock limit, --stop-after) continues to the same numbers
     python evaluate.py --out runs/eval_paper --resume
+    # an OUT holding a previous run (finished or not) is refused; --overwrite starts it afresh
     # tiny CPU demo from the shipped turbulent demo-grid field (32x32x48)
     python evaluate.py --domain demo --device cpu --init data/demo_field.h5 --window-learnt 4.25 \
         --window-baseline 2.125 --block-min 0.5 --out runs/eval_demo     # ~2 min on 2 cores
@@ -89,8 +90,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 # ----------------------------------------------------------------------------- configuration
 @dataclass
 class Config:
-    domain: str = field(default="paper", metadata=dict(
-        help="solver preset of the evaluation domain: paper (256x256x100), mfu (64x64x100), demo (32x32x48)"))
+    domain: str = field(default="paper", metadata=dict(choices=tuple(S.PRESETS), help=(
+        "solver preset of the evaluation domain: paper (256x256x100), mfu (64x64x100), demo (32x32x48)")))
     init: str = field(default="", metadata=dict(
         help="initial field, an HDF5 written by solver.py (member --init-member is used); a field on a "
              "coarser wall-parallel grid that divides this one is tiled (and spun up). Empty: laminar trip "
@@ -145,8 +146,9 @@ class Config:
     action_bins: int = field(default=50, metadata=dict(help="histogram bins of the raw decisions on [-1, 1]"))
     snapshots: int = field(default=4, metadata=dict(
         help="instantaneous (w_w, u', w') planes stored per case, evenly spaced over its window"))
-    device: str = field(default="auto", metadata=dict(help="cuda, cpu or auto (cuda when available)"))
-    dtype: str = field(default="auto", metadata=dict(
+    device: str = field(default="auto", metadata=dict(type=S.device_name,
+                                                      help="cuda, cuda:N, cpu or auto (cuda when available)"))
+    dtype: str = field(default="auto", metadata=dict(choices=("auto", "float32", "float64"),
         help="float32, float64 or auto (float32 on CUDA, float64 on CPU); the networks run in float32"))
     eager: bool = field(default=False, metadata=dict(
         help="no torch.compile / CUDA graphs (debugging; much slower on GPU)"))
@@ -158,6 +160,8 @@ class Config:
     resume: bool = field(default=False, metadata=dict(
         help="continue OUT/checkpoint.pt with its saved settings (only --out, --checkpoint-every, "
              "--stop-after, --save-fields, --progress and --device are taken from the command line)"))
+    overwrite: bool = field(default=False, metadata=dict(
+        help="start afresh in an OUT that holds a previous run (finished or not), removing its files"))
     checkpoint_every: int = field(default=200, metadata=dict(
         help="write OUT/checkpoint.pt every this many actuations (0: only when stopping early)"))
     stop_after: int = field(default=0, metadata=dict(
@@ -167,13 +171,18 @@ class Config:
     progress: bool = field(default=True, metadata=dict(help="tqdm progress bar over actuations"))
 
 
-RESUME_OVERRIDES = ("out", "resume", "checkpoint_every", "stop_after", "save_fields", "progress", "device")
+RESUME_OVERRIDES = ("out", "resume", "overwrite", "checkpoint_every", "stop_after", "save_fields", "progress",
+                    "device")
+# what a run leaves in OUT (a folder holding any of them is a previous run's); checkpoint.pt resumes
+RUN_OUTPUTS = ("summary.json", "tab_dr.md", "stats_*.h5", "checkpoint.pt", "init_field.h5", "final_fields.h5",
+               "es_log.jsonl", "es_summary.json")
+CHECKPOINT_KEYS = ("config", "it", "t", "nstep", "rows", "u_tau_ref", "died", "elapsed", "cases", "fields", "alive",
+                   "acc", "rng", "controllers")
 
 
 def parse_args(argv=None) -> Config:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="Definitions, outputs and launch lines: the module docstring of evaluate.py.")
+    p = S.ArgParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                    epilog="Definitions, outputs and launch lines: the module docstring of evaluate.py.")
     for f in fields(Config):
         flag = "--" + f.name.replace("_", "-")
         help_ = f.metadata["help"]
@@ -184,10 +193,39 @@ def parse_args(argv=None) -> Config:
             p.add_argument(flag, default=default, action=argparse.BooleanOptionalAction, help=help_)
         elif f.name == "policy":
             p.add_argument(flag, action="append", default=[], metavar="NAME=PATH", help=help_)
+        elif "choices" in f.metadata:
+            p.add_argument(flag, choices=f.metadata["choices"], default=default, help=help_)
         else:
-            typ = {"int": int, "float": float}.get(f.type if isinstance(f.type, str) else f.type.__name__, str)
-            p.add_argument(flag, type=typ, default=default, help=help_)
+            typ = {"int": S.number(int), "float": S.number(float)}.get(
+                f.type if isinstance(f.type, str) else f.type.__name__, str)
+            p.add_argument(flag, type=f.metadata.get("type", typ), default=default, help=help_)
     return Config(**vars(p.parse_args(argv)))
+
+
+def check_settings(cfg: Config):
+    """Every number in range, before anything is read or written (also for settings that did not
+    come through the command line, e.g. a resumed run's)."""
+    flag = lambda k: "--" + k.replace("_", "-")  # noqa: E731
+    for k in ("steps_per_action", "stats_every", "pdf_bins", "map_bins", "action_bins"):
+        if getattr(cfg, k) < 1:
+            raise EvalError(f"{flag(k)} {getattr(cfg, k)}: must be >= 1")
+    for k in ("init_member", "reset_every", "nx", "ny", "nz", "det_index", "snapshots", "checkpoint_every",
+              "stop_after"):
+        if getattr(cfg, k) < 0:
+            raise EvalError(f"{flag(k)} {getattr(cfg, k)}: must be >= 0")
+    for k in ("spinup", "settle"):
+        v = getattr(cfg, k)
+        if not (v == -1 or 0 <= v < math.inf):
+            raise EvalError(f"{flag(k)} {v:g}: must be >= 0 (or -1, auto)")
+    if cfg.opposition_every < 0 or (cfg.opposition_every and cfg.steps_per_action % cfg.opposition_every):
+        raise EvalError(f"--opposition-every {cfg.opposition_every} must divide --steps-per-action "
+                        f"{cfg.steps_per_action}")
+    for k in ("window_learnt", "window_baseline", "block_min", "pdf_range_u", "pdf_range_w",
+              "map_range_u", "map_range_w"):
+        if not 0 < getattr(cfg, k) < math.inf:
+            raise EvalError(f"{flag(k)} {getattr(cfg, k):g}: must be > 0")
+    if not math.isfinite(cfg.opposition_alpha):
+        raise EvalError("--opposition-alpha must be finite")
 
 
 class EvalError(Exception):
@@ -476,7 +514,7 @@ def select_cases(cfg: Config) -> list[Case]:
                   f"--{name.replace('_', '-')} PATH)")
             continue
         try:
-            net, _ = P.load_policy(path)
+            net, _ = P.load_policy(path, pickle_hint=None)
         except P.CheckpointError as e:
             raise EvalError(f"case {name}: {_one_line(e)}") from None
         out.append(Case(name, LABELS.get(name, name), "policy", cfg.window_learnt, path, _sha256(path), net))
@@ -493,12 +531,10 @@ def solver_config(cfg: Config) -> S.Config:
 
 
 def pick_device(cfg: Config):
-    name = cfg.device
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise EvalError("--device cuda requested but CUDA is not available")
-    dev = torch.device(name)
+    try:
+        dev = torch.device(S.pick_device(S.device_name(cfg.device)))
+    except argparse.ArgumentTypeError as e:
+        raise EvalError(f"--device {e}") from None
     dt = cfg.dtype if cfg.dtype != "auto" else ("float32" if dev.type == "cuda" else "float64")
     if dt not in ("float32", "float64"):
         raise EvalError(f"--dtype {cfg.dtype!r}: choose float32, float64 or auto")
@@ -552,7 +588,7 @@ def spin_up(cfg, scfg, fields_, device, dtype, out_dir, seconds):
         flow.load_state({**fields_, "ww": np.zeros((scfg.ny, scfg.nx))})
         flow.project()
     n = int(round(seconds / scfg.dt))
-    chunk = max(1, cfg.steps_per_action * 20)
+    chunk = max(1, cfg.steps_per_action)              # the host reads the health once per interval
     bar = tqdm(total=n, desc="spin-up", unit="step", disable=not cfg.progress)
     while flow.nstep < n:
         k = min(chunk, n - flow.nstep)
@@ -562,7 +598,7 @@ def spin_up(cfg, scfg, fields_, device, dtype, out_dir, seconds):
         s = flow.scalars()
         bar.set_postfix_str(f"t={flow.t:.1f} Re_tau={math.sqrt(max(float(s['tau_w'][0]), 0)) / scfg.nu:.1f}")
         if not bool(flow.healthy.all()):
-            raise EvalError(f"the spin-up diverged at t={flow.t:.2f} (NaN or CFL > {scfg.cfl_max})")
+            raise EvalError(f"the spin-up diverged at t={float(flow.bad_time[0]):.2f} (NaN or CFL > {scfg.cfl_max})")
     bar.close()
     path = os.path.join(out_dir, "init_field.h5")
     S.save_field(path, flow)
@@ -626,7 +662,7 @@ def case_record(c, j, x, ref, acc, cfg, scfg, g, n_settle, T_act, u_tau_ref):
     # pressure work <w_w p_wall> = -W_w plus the KE flux; W_w > 0 is work done BY the fluid
     wall_in = m["ke_flux"] - m["wall_power"]
     E_in = m["pumping_power"] + wall_in / H
-    r = dict(label=c.label, status="ok", policy=c.path or None, t_window=c.n_win * T_act,
+    r = dict(label=c.label, status="ok", policy=S.project_path(c.path) or None, t_window=c.n_win * T_act,
              n_samples=c.n_win, dpdx_mean=dp, dpdx_se=bse["se"], dpdx_ref=dp0, dr=dr, dr_se=dr_se,
              dr_se_case_only=dr_se_case, block_time=bse["block_time"], block_samples=bse["block_samples"],
              n_blocks=bse["n_blocks"], block_plateau=bse["plateau"], tau_w=m["tau_w"], u_tau=u_tau,
@@ -661,7 +697,7 @@ def case_record(c, j, x, ref, acc, cfg, scfg, g, n_settle, T_act, u_tau_ref):
                  Nx=scfg.nx, Ny=scfg.ny, Nz=scfg.nz, gr=scfg.gr, det_index=scfg.det_index,
                  z_det=float(g.zf[scfg.det_index]), z_det_u=float(g.zc[scfg.det_index - 1]),
                  dt=scfg.dt, steps_per_action=cfg.steps_per_action, t_settle=n_settle * T_act,
-                 u_tau_ref=u_tau_ref, policy=c.path, domain=cfg.domain,
+                 u_tau_ref=u_tau_ref, policy=S.project_path(c.path), domain=cfg.domain,
                  **{k: r[k] for k in ("t_window", "n_samples", "dpdx_mean", "dpdx_ref", "dr", "dr_se", "u_tau",
                                       "re_tau_eff", "pumping_power", "wall_power", "ke_flux", "net_saving",
                                       "momentum_residual", "actuation_rms", "saturated_fraction", "expenditure",
@@ -685,20 +721,6 @@ def _write_text(path, text):
         with open(tmp, "w") as fh:
             fh.write(text)
     _atomic(path, write)
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def write_stats_h5(path, attrs, data, gattrs):
@@ -783,11 +805,15 @@ def _git_commit():
 
 # ----------------------------------------------------------------------------- main
 def main(argv=None) -> int:
+    cfg = parse_args(argv)
+    made = S.new_dirs(cfg.out) if cfg.out else []
     try:
-        return run(parse_args(argv))
+        return run(cfg)
     except (EvalError, S.SolverError, P.CheckpointError) as e:
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
+    finally:
+        S.discard_new_dirs(made)  # a run that failed before writing leaves no empty folder
 
 
 def run(cfg: Config) -> int:
@@ -795,32 +821,26 @@ def run(cfg: Config) -> int:
 
     # ---- settings: a resumed run takes its saved settings, bar a few run-control flags
     ckpt = None
+    if cfg.resume and cfg.overwrite:
+        raise EvalError("--resume and --overwrite exclude each other")
     if cfg.resume:
         if not cfg.out:
             raise EvalError("--resume needs --out, the folder of the run to continue")
         cpath = os.path.join(cfg.out, "checkpoint.pt")
         if not os.path.isfile(cpath):
-            raise EvalError(f"nothing to resume: {cpath} not found")
+            raise EvalError(f"--resume: no {cpath} to continue (leave out --resume to start a new run)")
+        ckpt = P.read_checkpoint(cpath, "evaluation checkpoint", pickle_hint=None)
+        missing = [k for k in CHECKPOINT_KEYS if not isinstance(ckpt, dict) or k not in ckpt]
+        if missing:
+            raise EvalError(f"{cpath} is not an evaluate.py checkpoint: missing {', '.join(missing)}")
         try:
-            ckpt = torch.load(cpath, map_location="cpu", weights_only=True)
             saved = Config(**ckpt["config"])
-        except Exception as e:
-            raise EvalError(f"cannot read checkpoint {cpath}: {type(e).__name__}: {_one_line(e)}") from None
+        except TypeError as e:
+            raise EvalError(f"{cpath}: settings this evaluate.py does not know ({_one_line(e)})") from None
         cfg = dataclasses.replace(saved, **{k: getattr(cfg, k) for k in RESUME_OVERRIDES})
+    check_settings(cfg)
     out_dir = cfg.out or os.path.join("runs", f"eval__{cfg.domain}__{time.strftime('%Y%m%d-%H%M%S')}")
-    if not cfg.resume and os.path.isfile(os.path.join(out_dir, "checkpoint.pt")):
-        raise EvalError(f"{out_dir} holds an unfinished run (checkpoint.pt): continue it with --resume, "
-                        "or remove the checkpoint / choose another --out")
-    for k in ("steps_per_action", "stats_every", "pdf_bins", "map_bins", "action_bins"):
-        if getattr(cfg, k) < 1:
-            raise EvalError(f"--{k.replace('_', '-')} must be >= 1")
-    if cfg.opposition_every < 0 or (cfg.opposition_every and cfg.steps_per_action % cfg.opposition_every):
-        raise EvalError(f"--opposition-every {cfg.opposition_every} must divide --steps-per-action "
-                        f"{cfg.steps_per_action}")
-    for k in ("window_learnt", "window_baseline", "block_min", "pdf_range_u", "pdf_range_w",
-              "map_range_u", "map_range_w"):
-        if not getattr(cfg, k) > 0:
-            raise EvalError(f"--{k.replace('_', '-')} must be > 0")
+    stale = S.claim_run_folder(out_dir, RUN_OUTPUTS, cfg.resume, cfg.overwrite, "checkpoint.pt")
 
     # ---- set-up: validate every input before any DNS
     scfg = solver_config(cfg)
@@ -843,6 +863,10 @@ def run(cfg: Config) -> int:
                             f"(saved: {', '.join(n for n, _ in saved_cases)}); a policy file changed?")
     else:
         init_fields, tiled = read_init(cfg, scfg)
+    inputs = {os.path.realpath(p) for p in [cfg.init] + [c.path for c in cases] if p}
+    for name in stale:  # --overwrite, every input good: the previous run's files go (never an input)
+        if os.path.realpath(os.path.join(out_dir, name)) not in inputs:
+            os.remove(os.path.join(out_dir, name))
     os.makedirs(out_dir, exist_ok=True)
     copy_es_log(cases, out_dir)
     torch.manual_seed(cfg.seed)
@@ -963,9 +987,11 @@ def run(cfg: Config) -> int:
             ran += 1
             for b, r in enumerate(rows):
                 if host[b] < 0.5 and cases[r].name not in died:
-                    died[cases[r].name] = [it - 1, flow.t]
+                    t_bad = float(flow.bad_time[b])
+                    died[cases[r].name] = [it - 1, t_bad if math.isfinite(t_bad) else flow.t]
                     bar.write(f"case {cases[r].name} diverged (NaN or CFL > {scfg.cfl_max}) during actuation "
-                              f"{it - 1} (t = {flow.t:.2f}); it is no longer accumulated, the others go on")
+                              f"{it - 1} (t = {died[cases[r].name][1]:.3f}); it is no longer accumulated, the "
+                              "others go on")
             if "noctrl" in died:
                 raise EvalError(f"the non-actuated reference diverged at t={died['noctrl'][1]:.2f}: no drag "
                                 "reduction can be measured (check the initial field, dt, the grid)")
@@ -1012,7 +1038,7 @@ def run(cfg: Config) -> int:
     for j, c in enumerate(cases):
         if c.name in died:
             results[c.name] = dict(label=c.label, status=f"diverged at t={died[c.name][1]:.2f}",
-                                   t_window=c.n_win * T_act, policy=c.path or None)
+                                   t_window=c.n_win * T_act, policy=S.project_path(c.path) or None)
             continue
         x = ts[n_settle: n_settle + c.n_win, j]
         if c.name == "noctrl":
@@ -1023,8 +1049,12 @@ def run(cfg: Config) -> int:
         write_stats_h5(path, attrs, data, gattrs)
         files.append(os.path.basename(path))
     elapsed += wall
+    config = dataclasses.asdict(cfg)  # paths as the project's or as run names, never a machine's
+    config.update(init=S.project_path(cfg.init), out=S.project_path(cfg.out), gru_marl=S.project_path(cfg.gru_marl),
+                  es=S.project_path(cfg.es), policy=[n + "=" + S.project_path(p) for n, _, p in
+                                                     (item.partition("=") for item in cfg.policy)])
     summary = dict(
-        config=dataclasses.asdict(cfg), out=out_dir, domain=cfg.domain, grid=[scfg.nx, scfg.ny, scfg.nz],
+        config=config, out=S.project_path(out_dir), domain=cfg.domain, grid=[scfg.nx, scfg.ny, scfg.nz],
         det_index=scfg.det_index, dt=scfg.dt, actuation_interval=T_act, t_settle=n_settle * T_act,
         device=str(device), device_name=torch.cuda.get_device_name() if device.type == "cuda" else "cpu",
         dtype=str(dtype)[6:], torch=torch.__version__, git_commit=_git_commit(),
@@ -1043,7 +1073,8 @@ def run(cfg: Config) -> int:
                         "charges that instead: E_in = P_p + wall_power_in/H",
             samples="scalars: per-step values averaged over each actuation interval; detection-plane "
                     "statistics: one plane per interval, at sensing"))
-    _write_text(os.path.join(out_dir, "summary.json"), json.dumps(_jsonable(summary), indent=2) + "\n")
+    _write_text(os.path.join(out_dir, "summary.json"), json.dumps(S.strict_json(summary), indent=2,
+                                                                    allow_nan=False) + "\n")
     table = markdown_tables(results, cases, cfg)
     _write_text(os.path.join(out_dir, "tab_dr.md"), table)
     print(table)

@@ -364,6 +364,49 @@ def test_bad_inputs_give_one_line_errors(inputs, tmp_path):
     assert not os.path.exists(tmp_path / "bad" / "stats_noctrl.h5")
 
 
+def _strings(x):
+    if isinstance(x, dict):
+        return [s for v in x.values() for s in _strings(v)]
+    if isinstance(x, list):
+        return [s for v in x for s in _strings(v)]
+    return [x] if isinstance(x, str) else []
+
+
+def test_a_finished_run_is_refused_unless_overwritten(inputs, tmp_path, capsys):
+    out = tmp_path / "again"
+    args = argv(inputs, out, "--cases", "noctrl,gru_marl")
+    assert E.main(args) == 0
+    first = (out / "summary.json").read_text()
+    assert E.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "holds a previous run" in err and "--overwrite" in err, err
+    assert "--resume" not in err                         # a finished run has nothing to continue
+    assert (out / "summary.json").read_text() == first
+    (out / "stats_es.h5").write_text("an earlier run's case")
+    assert E.main(args + ["--overwrite"]) == 0
+    assert not (out / "stats_es.h5").exists() and (out / "stats_gru_marl.h5").is_file()
+    # results name files relative to the project or by name, never by a machine's absolute path
+    s = summary(out)
+    assert not [x for x in _strings(s) if os.path.isabs(x)], [x for x in _strings(s) if os.path.isabs(x)]
+    assert s["config"]["init"] == "init.h5" and s["cases"]["gru_marl"]["policy"] == "gru_marl.pt"
+    with h5py.File(out / "stats_gru_marl.h5") as f:
+        assert f.attrs["policy"] == "gru_marl.pt"
+
+
+def test_checkpoint_errors_name_no_foreign_flags(tmp_path, capsys):
+    out = tmp_path / "ck"
+    out.mkdir()
+    import argparse
+    torch.save({"config": {}, "x": argparse.Namespace(a=1)}, out / "checkpoint.pt")
+    assert E.main(["--out", str(out), "--resume", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pickled Python objects" in err, err
+    assert "allow_pickle" not in err and "weights_only" not in err and "\x1b" not in err
+    torch.save({"config": {}}, out / "checkpoint.pt")
+    assert E.main(["--out", str(out), "--resume", "--no-progress"]) == 2
+    assert "not an evaluate.py checkpoint: missing it" in capsys.readouterr().err
+
+
 def test_help_documents_every_flag():
     r = subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--help"],
                        capture_output=True, text=True)
