@@ -1,0 +1,159 @@
+"""Bad command lines and bad inputs of solver.py, refine_es.py and evaluate.py, each run as a
+subprocess in a folder of its own: exactly one line on stderr, starting with 'error:', exit status
+2, and nothing written (no new file or folder). Every case fails before any simulation, so the
+table runs in about the time of the scripts' imports (a few cases at a time)."""
+import argparse
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+import torch
+
+import policy as P
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DEMO_FIELD = os.path.join(ROOT, "data", "demo_field.h5")
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": "", "MPLBACKEND": "Agg", "PYTHONPATH": ROOT}
+
+EVAL = ["--domain", "demo", "--init", DEMO_FIELD, "--device", "cpu", "--cases", "noctrl", "--no-progress",
+        "--out", "runs/e"]
+ES = "runs/es_demo_dr_seed0"       # the run folder of `python refine_es.py` on a CPU
+
+
+def _touch(*paths):
+    def make(d):
+        for p in paths:
+            os.makedirs(os.path.dirname(os.path.join(d, p)) or d, exist_ok=True)
+            with open(os.path.join(d, p), "w") as fh:
+                fh.write("a previous run's file\n")
+    return make
+
+
+def _garbage(path):
+    def make(d):
+        os.makedirs(os.path.dirname(os.path.join(d, path)) or d, exist_ok=True)
+        with open(os.path.join(d, path), "wb") as fh:
+            fh.write(b"not what it claims to be")
+    return make
+
+
+def _torch_file(path, obj):
+    def make(d):
+        os.makedirs(os.path.dirname(os.path.join(d, path)) or d, exist_ok=True)
+        torch.save(obj, os.path.join(d, path))
+    return make
+
+
+def _pickled_policy(path):
+    def make(d):
+        P.save_policy(os.path.join(d, path), P.PolicyNet(), {})
+        ck = torch.load(os.path.join(d, path), weights_only=True)
+        ck["meta"]["args"] = argparse.Namespace(lr=1.0)   # an object the weights-only reader refuses
+        torch.save(ck, os.path.join(d, path))
+    return make
+
+
+# (id, script, arguments, set-up of the folder, a phrase the error line must hold)
+CASES = [
+    ("solver-dtype", "solver.py", ["--dtype", "float16"], None, "invalid choice: 'float16'"),
+    ("solver-device", "solver.py", ["--device", "foo"], None, "--device"),
+    ("solver-time-negative", "solver.py", ["--time", "-5"], None, "--time"),
+    ("solver-time-text", "solver.py", ["--time", "abc"], None, "not a number"),
+    ("solver-gr-negative", "solver.py", ["--gr", "-0.5"], None, "--gr"),
+    ("solver-save-every", "solver.py", ["--save_every", "-1"], None, "--save_every"),
+    ("solver-nz", "solver.py", ["--nz", "2"], None, "--nz"),
+    ("solver-batch", "solver.py", ["--batch", "0"], None, "--batch"),
+    ("solver-preset", "solver.py", ["--preset", "huge"], None, "invalid choice"),
+    ("solver-stats-after-end", "solver.py", ["--time", "1", "--stats_from", "5"], None, "--stats_from"),
+    ("solver-tile-without-init", "solver.py", ["--tile", "4", "4"], None, "--tile needs"),
+    ("solver-init-missing", "solver.py", ["--init", "nope.h5"], None, "field file not found"),
+    ("solver-init-corrupt", "solver.py", ["--preset", "demo", "--device", "cpu", "--init", "bad.h5"],
+     _garbage("bad.h5"), "corrupt or incomplete field file"),
+    ("solver-resume-nothing", "solver.py", ["--resume", "--out", "runs/s"], None, "--resume: no runs/s/field.h5"),
+    ("solver-previous-run", "solver.py", ["--preset", "demo", "--device", "cpu", "--out", "runs/s"],
+     _touch("runs/s/field.h5", "runs/s/summary.json"), "holds a previous run"),
+    ("solver-resume-and-overwrite", "solver.py", ["--resume", "--overwrite", "--out", "runs/s"],
+     _touch("runs/s/field.h5"), "exclude each other"),
+    ("es-dtype", "refine_es.py", ["--dtype", "float16"], None, "invalid choice: 'float16'"),
+    ("es-device", "refine_es.py", ["--device", "foo"], None, "invalid choice: 'foo'"),
+    ("es-grid-two", "refine_es.py", ["--grid", "32,32"], None, "NX,NY,NZ"),
+    ("es-grid-text", "refine_es.py", ["--grid", "abc"], None, "NX,NY,NZ"),
+    ("es-grid-patch", "refine_es.py", ["--grid", "30,30,48"], None, "4-cell patch"),
+    ("es-chunk", "refine_es.py", ["--chunk", "-1", "--generations", "1"], None, "--chunk"),
+    ("es-population", "refine_es.py", ["--population", "5"], None, "must be even"),
+    ("es-sigma", "refine_es.py", ["--sigma", "0"], None, "--sigma"),
+    ("es-lam", "refine_es.py", ["--lam_e", "-1"], None, "--lam_e"),
+    ("es-init-missing", "refine_es.py", ["--init", "nope.h5"], None, "initial field not found"),
+    ("es-warm-missing", "refine_es.py", ["--warm_start", "nope.pt"], None, "policy checkpoint not found"),
+    ("es-warm-corrupt", "refine_es.py", ["--warm_start", "bad.pt"], _garbage("bad.pt"), "corrupt"),
+    ("es-warm-pickled", "refine_es.py", ["--warm_start", "pickled.pt"], _pickled_policy("pickled.pt"),
+     "pass --allow_pickle"),
+    ("es-resume-nothing", "refine_es.py", ["--resume"], None, f"--resume: no {ES}/es_state.pt"),
+    ("es-previous-run", "refine_es.py", [], _touch(f"{ES}/es_state.pt", f"{ES}/es_summary.json"),
+     "holds a previous run"),
+    ("es-resume-missing-keys", "refine_es.py", ["--resume"],
+     _torch_file(f"{ES}/es_state.pt", {"mean": torch.zeros(3), "generation": 1}), "missing adam"),
+    ("es-resume-corrupt", "refine_es.py", ["--resume"], _garbage(f"{ES}/es_state.pt"), "corrupt"),
+    ("es-resume-pickled", "refine_es.py", ["--resume"],
+     _torch_file(f"{ES}/es_state.pt", {"args": argparse.Namespace(a=1)}), "pass --allow_pickle"),
+    ("eval-device", "evaluate.py", EVAL + ["--device", "foo"], None, "--device"),
+    ("eval-dtype", "evaluate.py", EVAL + ["--dtype", "float16"], None, "invalid choice: 'float16'"),
+    ("eval-domain", "evaluate.py", EVAL + ["--domain", "huge"], None, "invalid choice"),
+    ("eval-snapshots", "evaluate.py", EVAL + ["--snapshots", "-1"], None, "--snapshots -1"),
+    ("eval-settle", "evaluate.py", EVAL + ["--settle", "-5"], None, "--settle -5"),
+    ("eval-spinup", "evaluate.py", EVAL + ["--spinup", "-3"], None, "--spinup -3"),
+    ("eval-window", "evaluate.py", EVAL + ["--window-baseline", "0"], None, "--window-baseline"),
+    ("eval-init-corrupt", "evaluate.py", EVAL + ["--init", "bad.h5"], _garbage("bad.h5"), "corrupt"),
+    ("eval-policy-pickled", "evaluate.py", EVAL + ["--cases", "noctrl,es", "--es", "pickled.pt"],
+     _pickled_policy("pickled.pt"), "only weights-only files are read"),
+    ("eval-resume-nothing", "evaluate.py", ["--resume", "--out", "runs/e"], None, "--resume: no runs/e/checkpoint.pt"),
+    ("eval-previous-run", "evaluate.py", EVAL, _touch("runs/e/summary.json", "runs/e/stats_noctrl.h5"),
+     "holds a previous run"),
+    ("eval-unfinished-run", "evaluate.py", EVAL, _touch("runs/e/checkpoint.pt"), "--resume to continue it"),
+    ("eval-resume-missing-keys", "evaluate.py", ["--resume", "--out", "runs/e"],
+     _torch_file("runs/e/checkpoint.pt", {"config": {}}), "not an evaluate.py checkpoint"),
+    ("eval-resume-pickled", "evaluate.py", ["--resume", "--out", "runs/e"],
+     _torch_file("runs/e/checkpoint.pt", {"config": argparse.Namespace(a=1)}), "only weights-only files"),
+]
+
+
+def _listing(d):
+    out = set()
+    for root, dirs, files in os.walk(d):
+        out.update(os.path.relpath(os.path.join(root, x), d) for x in dirs + files)
+    return out
+
+
+def _run(case, base):
+    name, script, args, setup, _ = case
+    d = os.path.join(base, name)
+    os.makedirs(d)
+    if setup:
+        setup(d)
+    before = _listing(d)
+    r = subprocess.run([sys.executable, os.path.join(ROOT, script), *args], cwd=d, env=ENV,
+                       capture_output=True, text=True, timeout=300)
+    return r, before, _listing(d)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    base = str(tmp_path_factory.mktemp("cli"))
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        runs = list(pool.map(lambda c: _run(c, base), CASES))
+    return {c[0]: r for c, r in zip(CASES, runs)}
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(results, case):
+    r, before, after = results[case[0]]
+    lines = r.stderr.splitlines()
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr[-2000:]
+    assert case[4] in lines[0], lines[0]
+    # no torch advice, no other program's flags, no terminal escape codes
+    for bad in ("Traceback", "weights_only", "allow_pickle=True", "\x1b"):
+        assert bad not in r.stderr, (bad, lines[0])
+    assert after == before, sorted(after - before)
