@@ -124,7 +124,7 @@ class Config:
     unreg: str = field(default="", metadata=dict(
         help="folder of the unregularised ES run for tab_unreg (default: RUN_DIR/unreg if present)"))
     reference: str = field(default="", metadata=dict(
-        help="MKM chan180.reystress file for the stress overlay (default: search shared/reference)"))
+        help="MKM chan180.reystress file for the stress overlay (default: data/mkm_chan180/chan180.reystress)"))
     decomp_scaling: str = field(default="own", metadata=dict(
         help="u_tau that sets z+ = 5 and 30 in tab_decomp: 'own' (each case) or 'baseline'"))
     snapshot: int = field(default=0, metadata=dict(
@@ -699,14 +699,11 @@ def fig_fik(cases, cfg, w: Writer):
     w.figure(fig, "fik")
 
 
+MKM_DIR = Path(__file__).resolve().parent / "data" / "mkm_chan180"   # shipped, see its README.md
+
+
 def _mkm_path(cfg):
-    if cfg.reference:
-        return Path(cfg.reference)
-    here = Path(__file__).resolve().parent
-    for p in (here / "shared/reference", here.parent / "shared/reference", Path("/work/shared/reference")):
-        if (p / "chan180.reystress").is_file():
-            return p / "chan180.reystress"
-    return None
+    return Path(cfg.reference) if cfg.reference else MKM_DIR / "chan180.reystress"
 
 
 def _load_mkm(cfg):

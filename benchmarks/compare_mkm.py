@@ -10,7 +10,8 @@ import os
 
 import numpy as np
 
-REF = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "reference")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REF = os.path.join(ROOT, "data", "mkm_chan180")
 
 
 def load_mkm(ref):

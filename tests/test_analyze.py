@@ -85,11 +85,9 @@ def test_renard_deck_closes_on_turbulent_like_profile():
 
 
 def mkm():
-    ref = Path("/work/shared/reference")
-    for p in (ROOT / "shared/reference", ROOT.parent / "shared/reference", ref):
-        if (p / "chan180.means").is_file() and (p / "chan180.reystress").is_file():
-            return np.loadtxt(p / "chan180.means"), np.loadtxt(p / "chan180.reystress")
-    pytest.skip("MKM reference data not available")
+    """The Moser-Kim-Mansour files shipped in data/mkm_chan180 (the ones analyze.py overlays)."""
+    assert an.MKM_DIR == ROOT / "data" / "mkm_chan180"
+    return np.loadtxt(an.MKM_DIR / "chan180.means"), np.loadtxt(an.MKM_DIR / "chan180.reystress")
 
 
 def test_fik_and_rd_on_mkm_reference():
