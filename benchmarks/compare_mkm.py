@@ -7,11 +7,14 @@ balance. Writes a PNG and a JSON of the numbers.
 import argparse
 import json
 import os
+import sys
 
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REF = os.path.join(ROOT, "data", "mkm_chan180")
+sys.path.insert(0, ROOT)
+from solver import project_path, strict_json  # noqa: E402  (the run as results name it: never a machine path)
 
 
 def load_mkm(ref):
@@ -32,7 +35,7 @@ def main():
     mk = load_mkm(a.ref)
     nu = float(p["nu"])
     zc = p["zc"]
-    res = dict(run=a.run, grid=s["grid"], stats_time=s.get("stats_time"), members=len(s["u_tau"]))
+    res = dict(run=project_path(a.run), grid=s["grid"], stats_time=s.get("stats_time"), members=len(s["u_tau"]))
     rows = []
     for b in range(p["U"].shape[0]):
         ut = float(p["u_tau"][b])
@@ -80,9 +83,10 @@ def main():
     os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
     fig.savefig(a.out + ".png", dpi=110)
     res.pop("curves")
+    res = strict_json(res)
     with open(a.out + ".json", "w") as fh:
-        json.dump(res, fh, indent=1)
-    print(json.dumps(res, indent=1))
+        json.dump(res, fh, indent=1, allow_nan=False)
+    print(json.dumps(res, indent=1, allow_nan=False))
 
 
 if __name__ == "__main__":
