@@ -64,9 +64,12 @@ grey and labelled with its attr 'label'.
     (axis -2 = y spanwise, axis -1 = x streamwise).
 Optional:
   runs/NAME/es_log.jsonl: one JSON object per candidate with keys generation, index, fitness, dr,
-    pen_t, pen_s, pen_0, pen_e, penalty, net_saving, wall_power, guard (bool).
+    pen_t, pen_s, pen_0, pen_e, penalty, net_saving, wall_power, guard (bool), healthy (bool; a
+    candidate that blew up has null numbers). Generations count from 1 (logs that start at 0 are
+    shown from 1 too).
   runs/NAME/es_summary.json: per-generation lists best_fitness, mean_dr, mean_penalty, and
-    'deployed' (read here as a dict with generation, index and/or fitness when present).
+    'deployed' (read here as a dict with generation, index and/or fitness when present);
+    generation_numbering "from 1" in refine_es.py's (older summaries count from 0).
   runs/NAME/unreg/ (or --unreg PATH): a second ES folder (stats_es.h5 + es_log.jsonl/es_summary.json)
     from the unregularised search, for Appendix A's table.
 Attrs of a group may also sit on its main dataset or, prefixed (policy_corr_u...), at the root:
@@ -596,6 +599,7 @@ def _log_ticks(ax, axis="x"):
 def _es_generations(log, summary):
     """Per-generation arrays (gen, best fitness, mean DR, mean penalty) from the log, else the
     summary. Guard-tripped candidates (relaminarised) are left out of the best and the means."""
+    from_one = (summary or {}).get("generation_numbering") == "from 1"
     if log:
         gens = sorted({int(r["generation"]) for r in log})
         best, mdr, mpen, nguard = [], [], [], 0
@@ -603,16 +607,18 @@ def _es_generations(log, summary):
             rows = [r for r in log if int(r["generation"]) == g]
             ok = [r for r in rows if not r.get("guard", False)] or rows
             nguard += len(rows) - len(ok)
-            best.append(max(float(r["fitness"]) for r in ok))
-            mdr.append(np.mean([float(r["dr"]) for r in ok if "dr" in r]) if any("dr" in r for r in ok) else np.nan)
-            mpen.append(np.mean([float(r["penalty"]) for r in ok if "penalty" in r])
-                        if any("penalty" in r for r in ok) else np.nan)
-        offset = 1 if gens[0] == 0 else 0  # generations are shown 1-based, as in the paper
+            # a candidate that blew up (healthy false; its fitness null) counts in neither the best nor the means
+            vals = lambda k: [float(r[k]) for r in ok if r.get(k) is not None and r.get("healthy", True)]  # noqa: E731
+            best.append(max(vals("fitness"), default=np.nan))
+            mdr.append(np.mean(vals("dr")) if vals("dr") else np.nan)
+            mpen.append(np.mean(vals("penalty")) if vals("penalty") else np.nan)
+        # generations are shown from 1, as in the paper (refine_es.py numbers them so; older logs from 0)
+        offset = 0 if from_one or gens[0] > 0 else 1
         return np.array(gens) + offset, np.array(best), np.array(mdr), np.array(mpen), offset, nguard
     if summary and summary.get("best_fitness"):
         n = len(summary["best_fitness"])
-        get = lambda k: np.array(summary.get(k) or [np.nan] * n, float)  # noqa: E731
-        return np.arange(1, n + 1), get("best_fitness"), get("mean_dr"), get("mean_penalty"), 1, 0
+        get = lambda k: np.array([np.nan if v is None else v for v in (summary.get(k) or [None] * n)], float)  # noqa: E731
+        return np.arange(1, n + 1), get("best_fitness"), get("mean_dr"), get("mean_penalty"), 0 if from_one else 1, 0
     return None
 
 

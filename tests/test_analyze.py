@@ -173,6 +173,20 @@ def test_es_log_tolerates_unfinished_last_line(tmp_path, capsys):
         an.read_es_run(tmp_path)
 
 
+def test_es_curve_reads_refine_es_numbering_and_blown_up_candidates():
+    """refine_es.py's files: generations from 1, a blown-up candidate with null numbers."""
+    log = [dict(generation=g, index=k, fitness=0.1 * g + 0.01 * k, dr=0.2, penalty=0.1, guard=False, healthy=True)
+           for g in (1, 2) for k in range(2)]
+    log.append(dict(generation=2, index=2, fitness=None, dr=None, penalty=None, guard=False, healthy=False))
+    summary = dict(generation_numbering="from 1", best_fitness=[0.11, 0.21],
+                   deployed=dict(generation=2, index=1, fitness=0.21))
+    gens, best, mdr, mpen, offset, nguard = an._es_generations(log, summary)
+    assert list(gens) == [1, 2] and best == pytest.approx([0.11, 0.21]) and mdr == pytest.approx([0.2, 0.2])
+    assert an._deployed(log, summary, offset) == (2, pytest.approx(0.21))
+    gens, best, *_ , offset, _ = an._es_generations(None, summary)        # the summary alone
+    assert list(gens) == [1, 2] and an._deployed(None, summary, offset)[0] == 2
+
+
 def test_help_lists_every_flag(capsys):
     with pytest.raises(SystemExit):
         an.parse_args(["--help"])
