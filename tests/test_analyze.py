@@ -85,11 +85,9 @@ def test_renard_deck_closes_on_turbulent_like_profile():
 
 
 def mkm():
-    ref = Path("/work/shared/reference")
-    for p in (ROOT / "shared/reference", ROOT.parent / "shared/reference", ref):
-        if (p / "chan180.means").is_file() and (p / "chan180.reystress").is_file():
-            return np.loadtxt(p / "chan180.means"), np.loadtxt(p / "chan180.reystress")
-    pytest.skip("MKM reference data not available")
+    """The Moser-Kim-Mansour files shipped in data/mkm_chan180 (the ones analyze.py overlays)."""
+    assert an.MKM_DIR == ROOT / "data" / "mkm_chan180"
+    return np.loadtxt(an.MKM_DIR / "chan180.means"), np.loadtxt(an.MKM_DIR / "chan180.reystress")
 
 
 def test_fik_and_rd_on_mkm_reference():
@@ -173,6 +171,20 @@ def test_es_log_tolerates_unfinished_last_line(tmp_path, capsys):
     (tmp_path / "es_log.jsonl").write_text('{"generation": 0, "fitn\n' + text)
     with pytest.raises(an.InputError):
         an.read_es_run(tmp_path)
+
+
+def test_es_curve_reads_refine_es_numbering_and_blown_up_candidates():
+    """refine_es.py's files: generations from 1, a blown-up candidate with null numbers."""
+    log = [dict(generation=g, index=k, fitness=0.1 * g + 0.01 * k, dr=0.2, penalty=0.1, guard=False, healthy=True)
+           for g in (1, 2) for k in range(2)]
+    log.append(dict(generation=2, index=2, fitness=None, dr=None, penalty=None, guard=False, healthy=False))
+    summary = dict(generation_numbering="from 1", best_fitness=[0.11, 0.21],
+                   deployed=dict(generation=2, index=1, fitness=0.21))
+    gens, best, mdr, mpen, offset, nguard = an._es_generations(log, summary)
+    assert list(gens) == [1, 2] and best == pytest.approx([0.11, 0.21]) and mdr == pytest.approx([0.2, 0.2])
+    assert an._deployed(log, summary, offset) == (2, pytest.approx(0.21))
+    gens, best, *_ , offset, _ = an._es_generations(None, summary)        # the summary alone
+    assert list(gens) == [1, 2] and an._deployed(None, summary, offset)[0] == 2
 
 
 def test_help_lists_every_flag(capsys):
