@@ -14,7 +14,9 @@ if [ ! -f "runs/$RUN/checkpoint.pt" ] && [ -f "$KEEP/checkpoint.pt" ]; then
 fi
 if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset mfu"; fi
 [ -n "${BENCH:-}" ] && python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
-python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} > "$OUT/train.log" 2>&1; rc=$?
+# LIMIT: a hard stop (s) below the call's own, so that whatever was written still gets copied
+timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} \
+  > "$OUT/train.log" 2>&1; rc=$?
 tr '\r' '\n' < "$OUT/train.log" | grep -v -E "^(marl|spin-up):" | tail -30
 for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt; do
   cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
