@@ -21,7 +21,7 @@ tr '\r' '\n' < "$OUT/train.log" | grep -v -E "^(marl|spin-up):" | tail -30
 for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt; do
   cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
 done
-[ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null
+[ -f "$OUT/mfu_bank.h5" ] || [ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null
 python - "$OUT/log.jsonl" <<'PY' 2>/dev/null
 import json, sys
 for l in open(sys.argv[1]):
