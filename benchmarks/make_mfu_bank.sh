@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The shipped mfu bank data/mfu_bank.h5: 8 independent flows spun up for 300 time units from the
 # laminar trip (seed 0) on the 64 x 64 x 100 minimal flow unit, kept as float16 u, v, w.
-#   bash benchmarks/make_mfu_bank.sh        # ~2-3 min on one H100; OUT=DIR also copies summary and bank
+#   bash benchmarks/make_mfu_bank.sh        # ~2-3 min on one H100; OUT=DIR also copies the bank there
 set -euo pipefail
 export PYTHONUNBUFFERED=1
 python solver.py --preset mfu --batch 8 --time 300 --save_every 300 --seed 0 --out runs/mfu_bank8 --overwrite \
@@ -13,5 +13,7 @@ pm.save_bank("data/mfu_bank.h5", {k: torch.as_tensor(f[k]) for k in "uvw"}, S.Co
              dict(time=f["time"], seed=0, made_by="python solver.py --preset mfu --batch 8 --time 300 --seed 0"))
 s = json.load(open("runs/mfu_bank8/summary.json"))
 print("bank data/mfu_bank.h5 written; Re_tau of the members over the second half:", s.get("re_tau"))
+print(json.dumps({k: s[k] for k in ("sim_time", "ms_per_step", "re_tau", "u_tau", "dpdx_mean", "device_name")
+                  if k in s}))
 PY
-if [ -n "${OUT:-}" ]; then cp runs/mfu_bank8/summary.json "$OUT/bank_summary.json"; cp data/mfu_bank.h5 "$OUT/"; fi
+if [ -n "${OUT:-}" ]; then cp data/mfu_bank.h5 "$OUT/"; fi
