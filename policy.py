@@ -5,7 +5,9 @@ controller"). A patch sees its 3x3 neighbourhood of patches (12x12 cells, period
 three channels, u'/0.064, w'/0.064 at the detection plane and its previous raw action, and
 emits one scalar a in (-1, 1). The wall velocity is Eq. (policy),
 
-    w_w = s * P[G_sigma * a],   sigma = 1.5 cells, s = 0.8 * 0.064, P: a -> a - mean(a).
+    w_w = s * P[G_b * a],   smoothing width b = 1.5 cells, s = 0.8 * 0.064, P: a -> a - mean(a),
+
+G_b the Gaussian of standard deviation b (PolicyConfig.smoothing_width; not the ES's sigma).
 
 Layout (shared with solver.py): wall-plane fields are (B, Ny, Nx), axis -2 = y (spanwise),
 axis -1 = x (streamwise); patch fields are (B, Py, Px) with Py = Ny // 4, Px = Nx // 4, and
@@ -32,12 +34,15 @@ Flat parameter order (get_flat / set_flat / population params), i.e. net.named_p
     fc.weight (1,64), fc.bias (1)
 GRU gates are stacked (r, z, n) as in torch.nn.GRUCell / nn.GRU.
 
-Examples:
+The objectives of both learning stages are defined here too: the four action penalties of Eq.
+(fitness) (penalty_terms, penalty), the drag reduction and the net power saving (drag_reduction,
+expenditure, net_saving), used by pretrain_marl.py, refine_es.py and evaluate.py alike.
+
+Launch:
     python policy.py                      # parameter count, layer by layer
     python policy.py --bench              # ms per forward / act, on CUDA if available
     python policy.py --bench --device cpu --dtype float64 --reps 3
 """
-import argparse
 import functools
 import math
 import os
@@ -51,10 +56,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.serialization import get_unsafe_globals_in_checkpoint
 
+import solver as S
+
 __all__ = [
     "PolicyConfig", "PolicyNet", "make_observation", "actions_to_wall", "get_flat", "set_flat",
     "param_breakdown", "GRUController", "Opposition", "ZeroController",
     "Mixed", "actuate", "save_policy", "load_policy", "read_checkpoint", "CheckpointError", "FORMAT",
+    "zero_mean", "penalty_terms", "temporal_penalty", "penalty", "PENALTIES", "drag_reduction", "expenditure",
+    "net_saving",
 ]
 
 FORMAT = "gru-marl-policy-v1"
@@ -75,8 +84,9 @@ class PolicyConfig:
     """GRU hidden size"""
     obs_scale: float = 0.064
     """omega_max: u' and w' are divided by it"""
-    sigma: float = 1.5
-    """Gaussian smoothing width of the wall field, grid cells"""
+    smoothing_width: float = 1.5
+    """standard deviation of the Gaussian that smooths the wall field, grid cells (files written
+    before it had this name call it 'sigma'; load_policy reads both)"""
     amplitude: float = 0.0512
     """s = 0.8 * omega_max, wall velocity per unit action (the solver's velocity units)"""
 
@@ -105,21 +115,28 @@ def make_observation(u_d, w_d, prev_a, patch=4, obs_scale=0.064):
 # Action pipeline: raw per-patch scalars -> smooth, mean-free wall velocity (Eq. policy)
 # ---------------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=16)
-def _gaussian_spectrum(n, sigma, device, dtype):
+def _gaussian_spectrum(n, width, device, dtype):
     """DFT of the sampled Gaussian summed over all its periodic images, normalised to unit sum.
 
     The image sum makes the kernel exactly periodic (no truncation); images farther than
-    10 sigma weigh < exp(-50) and are dropped. The kernel is even, so its DFT is real.
+    10 widths weigh < exp(-50) and are dropped. The kernel is even, so its DFT is real.
     """
-    images = math.ceil(10 * sigma / n) + 1
+    images = math.ceil(10 * width / n) + 1
     offset = torch.arange(n, dtype=torch.float64) + n * torch.arange(
         -images, images + 1, dtype=torch.float64)[:, None]
-    k = torch.exp(-0.5 * (offset / sigma) ** 2).sum(0)
+    k = torch.exp(-0.5 * (offset / width) ** 2).sum(0)
     return torch.fft.fft(k / k.sum()).real.to(device, dtype)
 
 
-def actions_to_wall(a, patch=4, sigma=1.5, scale=0.0512):
-    """w_w = scale * P[G_sigma * repeat(a)]: (B, Py, Px) -> (B, Py*patch, Px*patch). Differentiable.
+def zero_mean(a):
+    """P: a -> a - mean(a) over the last two axes (a wall plane, or the patch grid). Linear, so
+    exactly differentiable."""
+    return a - a.mean((-2, -1), keepdim=True)
+
+
+def actions_to_wall(a, patch=4, width=1.5, scale=0.0512):
+    """w_w = scale * P[G_width * repeat(a)]: (B, Py, Px) -> (B, Py*patch, Px*patch), G_width the
+    Gaussian of standard deviation `width` cells (the smoothing width). Differentiable.
 
     The smoothing is an FFT convolution with the exactly periodic Gaussian (see
     _gaussian_spectrum); the 2-D kernel is the product of the y and x kernels. The kernel has
@@ -127,10 +144,10 @@ def actions_to_wall(a, patch=4, sigma=1.5, scale=0.0512):
     """
     field = a.repeat_interleave(patch, -2).repeat_interleave(patch, -1)
     ny, nx = field.shape[-2:]
-    gy = _gaussian_spectrum(ny, sigma, field.device, field.dtype)
-    gx = _gaussian_spectrum(nx, sigma, field.device, field.dtype)[: nx // 2 + 1]
+    gy = _gaussian_spectrum(ny, width, field.device, field.dtype)
+    gx = _gaussian_spectrum(nx, width, field.device, field.dtype)[: nx // 2 + 1]
     smooth = torch.fft.irfft2(torch.fft.rfft2(field) * (gy[:, None] * gx), s=(ny, nx))
-    return scale * (smooth - smooth.mean((-2, -1), keepdim=True))
+    return scale * zero_mean(smooth)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -309,7 +326,7 @@ class GRUController:
                 a = (a + noise).clamp(-1.0, 1.0)
             self.hidden, self.prev_action = h.reshape(self.hidden.shape), a
             self.step += 1
-            ww = actions_to_wall(a.to(u_d.dtype), cfg.patch, cfg.sigma, cfg.amplitude)
+            ww = actions_to_wall(a.to(u_d.dtype), cfg.patch, cfg.smoothing_width, cfg.amplitude)
         return ww, a
 
     def state_dict(self):
@@ -347,7 +364,7 @@ class Opposition(_Stateless):
     def act(self, u_d, w_d, noise=None):
         if noise is not None:
             raise ValueError("opposition control is deterministic; it takes no noise")
-        return -self.alpha * (w_d - w_d.mean((-2, -1), keepdim=True)), None
+        return -self.alpha * zero_mean(w_d), None
 
 
 class ZeroController(_Stateless):
@@ -410,6 +427,58 @@ def actuate(flow, ctrl, steps, noise=None, check=True):
 
 
 # ---------------------------------------------------------------------------------------------
+# Objectives: the action penalties of Eq. (fitness), drag reduction and net power saving
+# ---------------------------------------------------------------------------------------------
+PENALTIES = ("temporal", "spatial", "mean", "energy")
+
+
+def temporal_penalty(a, prev):
+    """<(Delta_t a)^2>: the mean square change of the raw decisions a (..., Py, Px) from the
+    previous actuation's prev (same shape), per action field (...)."""
+    return ((a - prev) ** 2).mean((-2, -1))
+
+
+def penalty_terms(a, prev=None):
+    """The penalty terms of Eq. (fitness) of raw decisions a (..., Py, Px), each per action field
+    (...): temporal <(Delta_t a)^2> (only when the previous actuation's prev is given), spatial
+    <(Delta_x a)^2 + (Delta_y a)^2> with periodic neighbours on the patch grid, mean <abar^2>
+    (the square of the field's mean) and energy <a^2>."""
+    out = {} if prev is None else dict(temporal=temporal_penalty(a, prev))
+    out.update(spatial=((a - a.roll(1, -1)) ** 2 + (a - a.roll(1, -2)) ** 2).mean((-2, -1)),
+               mean=a.mean((-2, -1)) ** 2, energy=(a ** 2).mean((-2, -1)))
+    return out
+
+
+def penalty(terms, lambda_t, lambda_s, lambda_0, lambda_e, start=None):
+    """lambda_t temporal + lambda_s spatial + lambda_0 mean + lambda_e energy of penalty_terms'
+    dict (or of their window averages), added in that order onto `start` when given (the actor's
+    -Q of pretrain_marl.py): one sum, so both stages weigh the terms alike."""
+    total = start
+    for w, k in zip((lambda_t, lambda_s, lambda_0, lambda_e), PENALTIES):
+        x = w * terms[k]
+        total = x if total is None else total + x
+    return total
+
+
+def drag_reduction(dpdx, dpdx0):
+    """DR = 1 - <dp/dx> / <dp/dx>_0, against the uncontrolled mean pressure gradient (the flow
+    rate is held, so the drag is the pressure gradient)."""
+    return 1.0 - dpdx / dpdx0
+
+
+def expenditure(pumping_power, wall_power, H=1.0):
+    """E = P_p + W_w / H: the pumping power P_p = -<dp/dx U_b> and the wall power W_w =
+    -<w_w p_wall> (the paper's Eq. powers, the solver's wall_power) of a half channel of height H."""
+    return pumping_power + wall_power / H
+
+
+def net_saving(E, E0):
+    """(E_0 - E) / E_0: the share of the uncontrolled expenditure E_0 that control saves, its wall
+    power charged (Appendix A)."""
+    return (E0 - E) / E0
+
+
+# ---------------------------------------------------------------------------------------------
 # Checkpoints
 # ---------------------------------------------------------------------------------------------
 class CheckpointError(ValueError):
@@ -421,8 +490,16 @@ _REFERENCE_RENAME = {f"gru.{k}_l0": f"gru.{k}" for k in ("weight_ih", "weight_hh
 _REFERENCE_NESTING = ("actor_state_dict", "actor", "state_dict")
 
 
+def _renamed_config(config):
+    """A checkpoint's config with the names of earlier files updated (sigma -> smoothing_width)."""
+    config = dict(config)
+    if "sigma" in config and "smoothing_width" not in config:
+        config["smoothing_width"] = config.pop("sigma")
+    return config
+
+
 def save_policy(path, net, meta):
-    """Write {format, state_dict, config, meta} atomically (path.tmp, fsync, os.replace).
+    """Write {format, state_dict, config, meta} atomically (solver.atomic_write, with fsync).
 
     meta: free-form, plain Python values only (str, int, float, bool, None, list, tuple,
     dict, tensors) so that the file loads with weights_only=True; 'saved_at' (UTC) and
@@ -433,17 +510,14 @@ def save_policy(path, net, meta):
             "torch": str(torch.__version__), **meta}
     ckpt = {"format": FORMAT, "config": asdict(net.cfg), "meta": meta,
             "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()}}
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        torch.save(ckpt, f)
-        f.flush()
-        os.fsync(f.fileno())
-    unsafe = get_unsafe_globals_in_checkpoint(tmp)
-    if unsafe:
-        os.remove(tmp)
-        raise TypeError(f"meta holds objects that weights_only loading refuses ({', '.join(unsafe)}); "
-                        "convert them to str/int/float/list/dict")
-    os.replace(tmp, path)
+
+    def write(tmp):
+        torch.save(ckpt, tmp)
+        unsafe = get_unsafe_globals_in_checkpoint(tmp)
+        if unsafe:
+            raise TypeError(f"meta holds objects that weights_only loading refuses ({', '.join(unsafe)}); "
+                            "convert them to str/int/float/list/dict")
+    S.atomic_write(path, write, fsync=True)
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
@@ -515,7 +589,7 @@ def load_policy(path, allow_pickle=False, pickle_hint="if you trust its source, 
         if ckpt["format"] != FORMAT:
             raise CheckpointError(f"{path}: unsupported format {ckpt['format']!r}, expected {FORMAT!r}")
         try:
-            cfg = PolicyConfig(**ckpt["config"])
+            cfg = PolicyConfig(**_renamed_config(ckpt["config"]))
             state, meta = ckpt["state_dict"], ckpt["meta"]
         except (KeyError, TypeError) as e:
             raise CheckpointError(f"{path}: malformed {FORMAT} checkpoint ({type(e).__name__}: {e})") from e
@@ -564,27 +638,28 @@ def _time_ms(fn, reps, device):
     return (time.perf_counter() - t0) * 1e3 / reps
 
 
-def main():
-    parser = argparse.ArgumentParser(description="Print the policy network's parameters per layer; "
-                                                 "with --bench, time it.")
-    parser.add_argument("--bench", action="store_true",
-                        help="time the population forward and act() for 24 candidates x 64x64 "
-                             "patches (ES) and 128 envs x 16x16 patches (MARL)")
-    parser.add_argument("--device", default=None,
-                        help="torch device for --bench (default: cuda if available, else cpu)")
-    parser.add_argument("--dtype", default="float32", choices=("float32", "float64"),
-                        help="dtype of the network and the fields in --bench")
-    parser.add_argument("--reps", type=int, default=3, help="timed calls per case, after one warm-up")
-    args = parser.parse_args()
+@dataclass
+class BenchArgs:
+    bench: bool = S.option(False, "time the population forward and act() for 24 candidates x 64x64 patches (ES) "
+                           "and 128 envs x 16x16 patches (MARL)")
+    device: str = S.option("auto", "torch device for --bench: cuda, cuda:N, cpu or auto (cuda when available)",
+                           type=S.device_name)
+    dtype: str = S.option("float32", "dtype of the network and the fields in --bench",
+                          choices=("float32", "float64"))
+    reps: int = S.option(3, "timed calls per case, after one warm-up", type=S.number(int, lo=1))
 
+
+def main(argv=None):
+    args, _ = S.parse_config(BenchArgs, argv, __doc__, description="policy.py: print the policy network's "
+                             "parameters per layer; with --bench, time it.")
     net = PolicyNet()
     for layer, n in param_breakdown(net).items():
         print(f"{layer:14s}{n:8,d}")
     print(f"{'total':14s}{sum(p.numel() for p in net.parameters()):8,d}")
     if not args.bench:
-        return
+        return 0
 
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = S.pick_device(args.device)
     dtype = getattr(torch, args.dtype)
     net = net.to(device, dtype)
     print(f"device {device}, {dtype}, torch {torch.__version__}")
@@ -601,7 +676,13 @@ def main():
         act_shared = _time_ms(lambda: shared.act(u, w), args.reps, device)
         print(f"{B:4d} flows x {ny // 4}x{nx // 4} patches: population forward {fwd:8.1f} ms, "
               f"population act {act:8.1f} ms, shared-parameter act {act_shared:8.1f} ms")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+    try:
+        sys.exit(main())
+    except S.SolverError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

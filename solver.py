@@ -24,9 +24,11 @@ Staggering (0-based index i, j, k of cell (i, j, k), which spans
     p[k, j, i] at the cell centre.  The wall face zf[0]=0 carries w = w_w (self.ww).
 
 Launch:
-    python solver.py --preset mfu --time 300 --out runs/mfu_spinup          # spin-up + stats
-    python solver.py --preset paper --init runs/mfu_spinup/field.h5 --tile 4 4 --time 200 --out runs/paper
-    python solver.py --preset demo --time 50 --out runs/demo --device cpu
+    python solver.py --preset mfu --time 300 --run-name mfu_spinup         # spin-up + stats in runs/mfu_spinup
+    python solver.py --preset paper --init runs/mfu_spinup/field.h5 --tile 4 4 --time 200 --run-name paper
+    python solver.py --preset demo --time 50 --run-name demo --device cpu
+    python solver.py --preset demo --time 100 --run-name demo --device cpu --resume   # continue it to t = 100
+    python solver.py --help                                                 # every flag
 Python API: see README ("Driving the solver from Python").
 """
 from __future__ import annotations
@@ -37,8 +39,10 @@ import functools
 import json
 import math
 import os
+import subprocess
 import sys
 import time
+import typing
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -316,11 +320,11 @@ def read_grid(path: str, nz: int | None = None, lz: float = 1.0) -> dict:
 def write_grid(path: str, grid: "Grid"):
     """Write a grid as CaNS's grid.bin (dzc, dzf, zc, zf over k = 1..nz, float64 stream), which
     read_grid (and Config.grid_file) reads back exactly."""
-    tmp = _atomic_path(path)
-    with open(tmp, "wb") as fh:
-        for a in (grid.dzc, grid.dzf, grid.zc, grid.zf[1:]):
-            fh.write(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    os.replace(tmp, path)
+    def write(tmp):
+        with open(tmp, "wb") as fh:
+            for a in (grid.dzc, grid.dzf, grid.zc, grid.zf[1:]):
+                fh.write(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    atomic_write(path, write)
 
 
 def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
@@ -1460,9 +1464,39 @@ class Statistics:
 # ----------------------------------------------------------------------------------
 # I/O: HDF5 restart files (+ XDMF sidecar) and CaNS binary restart files
 # ----------------------------------------------------------------------------------
-def _atomic_path(path):
+def atomic_write(path, write, fsync: bool = False):
+    """Write the file at `path` whole or not at all: write(tmp) writes it under the temporary name
+    path + '.tmp' (a name, so h5py, torch.save, numpy and open all take it; matplotlib needs its
+    format= then), which replaces path in one os.replace. The folder is made when missing; fsync
+    flushes the file to the disk first; a write that fails leaves no temporary file behind."""
+    path = os.fspath(path)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    return path + ".tmp"
+    tmp = path + ".tmp"
+    try:
+        write(tmp)
+        if fsync:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_text(path, text: str):
+    """A text file, written atomically (atomic_write)."""
+    def write(tmp):
+        with open(tmp, "w") as fh:
+            fh.write(text)
+    atomic_write(path, write)
+
+
+def write_json(path, obj, indent: int | None = 2):
+    """Strict JSON (strict_json: NaN and inf as null, numpy scalars as Python's), atomically."""
+    write_text(path, json.dumps(strict_json(obj), indent=indent, allow_nan=False) + "\n")
 
 
 def save_field(path: str, flow: Channel, extra: dict | None = None, arrays: dict | None = None):
@@ -1470,24 +1504,25 @@ def save_field(path: str, flow: Channel, extra: dict | None = None, arrays: dict
     atomically, plus an XDMF sidecar (member 0) that ParaView opens. `extra` goes to attributes,
     `arrays` to datasets under run/ (a long run's accumulators, so --resume loses nothing)."""
     import h5py
-    tmp = _atomic_path(path)
     g = flow.grid
-    with h5py.File(tmp, "w") as h:
-        for k, a in flow.state().items():
-            h.create_dataset(k, data=a.detach().cpu().numpy())   # the flow's own precision
-        h.create_dataset("grid/zf", data=g.zf)
-        h.create_dataset("grid/zc", data=g.zc)
-        h.create_dataset("grid/dzf", data=g.dzf)         # as the run used them (read_grid reads all three)
-        h.attrs["config"] = json.dumps(dataclasses.asdict(flow.cfg))
-        h.attrs["time"] = flow.t
-        h.attrs["step"] = flow.nstep
-        h.attrs["layout"] = ("arrays (B, Nz, Ny, Nx); u at x faces, v at y faces, w at z faces "
-                             "zf[1..Nz] (w[:, k] at zf[k+1]), p at centres; ww = wall w at zf[0]")
-        for k, v in (extra or {}).items():
-            h.attrs[k] = v
-        for k, v in (arrays or {}).items():
-            h.create_dataset("run/" + k, data=torch.as_tensor(v).detach().cpu().numpy())
-    os.replace(tmp, path)
+
+    def write(tmp):
+        with h5py.File(tmp, "w") as h:
+            for k, a in flow.state().items():
+                h.create_dataset(k, data=a.detach().cpu().numpy())   # the flow's own precision
+            h.create_dataset("grid/zf", data=g.zf)
+            h.create_dataset("grid/zc", data=g.zc)
+            h.create_dataset("grid/dzf", data=g.dzf)         # as the run used them (read_grid reads all three)
+            h.attrs["config"] = json.dumps(dataclasses.asdict(flow.cfg))
+            h.attrs["time"] = flow.t
+            h.attrs["step"] = flow.nstep
+            h.attrs["layout"] = ("arrays (B, Nz, Ny, Nx); u at x faces, v at y faces, w at z faces "
+                                 "zf[1..Nz] (w[:, k] at zf[k+1]), p at centres; ww = wall w at zf[0]")
+            for k, v in (extra or {}).items():
+                h.attrs[k] = v
+            for k, v in (arrays or {}).items():
+                h.create_dataset("run/" + k, data=torch.as_tensor(v).detach().cpu().numpy())
+    atomic_write(path, write)
     _write_xdmf(path, flow)
 
 
@@ -1498,10 +1533,11 @@ def _write_xdmf(path: str, flow: Channel):
     base = os.path.basename(path)
     coords = path + ".coords.h5"
     import h5py
-    tmp = _atomic_path(coords)
-    with h5py.File(tmp, "w") as h:
-        h["x"], h["y"], h["z"] = x, y, g.zc
-    os.replace(tmp, coords)
+
+    def write(tmp):
+        with h5py.File(tmp, "w") as h:
+            h["x"], h["y"], h["z"] = x, y, g.zc
+    atomic_write(coords, write)
     dims = f"{cfg.nz} {cfg.ny} {cfg.nx}"
     items = "".join(
         f'<Attribute Name="{k}" Center="Node"><DataItem ItemType="HyperSlab" Dimensions="{dims}" Type="HyperSlab">'
@@ -1515,10 +1551,7 @@ def _write_xdmf(path: str, flow: Channel):
            f'<DataItem Dimensions="{cfg.ny}" NumberType="Float" Precision="8" Format="HDF">{cb}:/y</DataItem>'
            f'<DataItem Dimensions="{cfg.nz}" NumberType="Float" Precision="8" Format="HDF">{cb}:/z</DataItem>'
            f'</Geometry><Time Value="{flow.t}"/>{items}</Grid></Domain></Xdmf>\n')
-    tmp = _atomic_path(path + ".xmf")
-    with open(tmp, "w") as fh:
-        fh.write(xml)
-    os.replace(tmp, path + ".xmf")
+    write_text(path + ".xmf", xml)
 
 
 def load_field(path: str) -> dict:
@@ -1556,22 +1589,19 @@ def write_cans(path: str, flow: Channel, member: int = 0, layout: str = "single"
     arrs = {k: getattr(flow, k)[member].detach().double().cpu().numpy() for k in "uvwp"}
     tail = np.array([flow.t, float(flow.nstep)])
     # (Nz, Ny, Nx) C-order is the memory of a Fortran (nx, ny, nz) array
+    def writer(keys):
+        def write(tmp):
+            with open(tmp, "wb") as fh:
+                for k in keys:
+                    fh.write(np.ascontiguousarray(arrs[k]).tobytes())
+                fh.write(tail.tobytes())
+        return write
     if layout == "single":
-        tmp = _atomic_path(path)
-        with open(tmp, "wb") as fh:
-            for k in "uvwp":
-                fh.write(np.ascontiguousarray(arrs[k]).tobytes())
-            fh.write(tail.tobytes())
-        os.replace(tmp, path)
+        atomic_write(path, writer("uvwp"))
     elif layout == "split":
         root, ext = os.path.splitext(path)
         for k in "uvwp":
-            pth = f"{root}_{k}{ext or '.bin'}"
-            tmp = _atomic_path(pth)
-            with open(tmp, "wb") as fh:
-                fh.write(np.ascontiguousarray(arrs[k]).tobytes())
-                fh.write(tail.tobytes())
-            os.replace(tmp, pth)
+            atomic_write(f"{root}_{k}{ext or '.bin'}", writer(k))
     else:
         raise SolverError(f"unknown CaNS layout '{layout}'")
 
@@ -1639,13 +1669,86 @@ def tile_field(fields: dict, ty: int, tx: int, noise: float = 0.0, seed: int = 0
 
 
 # ----------------------------------------------------------------------------------
-# Command-line helpers (also used by refine_es.py and evaluate.py)
+# Command-line helpers of every stage: config dataclass -> flags, devices, run folders, provenance
 # ----------------------------------------------------------------------------------
 class ArgParser(argparse.ArgumentParser):
     """argparse that reports a bad command line as one line on stderr, 'error: ...', status 2."""
 
     def error(self, message):
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """--help: every option's help as its config field writes it, then its default unless the
+    help already tells it; the epilog (the script's launch lines) as written."""
+
+    def _get_help_string(self, action):
+        text, d = (action.help or "").replace("%", "%%"), action.default
+        if not action.option_strings or "default" in text or d is None or d is argparse.SUPPRESS:
+            return text
+        if isinstance(d, bool):
+            shown = "on" if d else "off"
+        elif isinstance(d, (list, tuple)):
+            shown = " ".join(map(str, d)) or "none"
+        else:
+            shown = d if d != "" else "none"
+        return f"{text} (default: {str(shown).replace('%', '%%')})"
+
+
+def option(default=dataclasses.MISSING, help: str = "", **argparse_kw):
+    """A field of a script's config dataclass that is also its command-line option: --NAME, the
+    field's name with hyphens (the field name is argparse's dest). `help` is written once, here,
+    and is what --help prints; argparse_kw (type, choices, nargs, metavar, action) go to
+    add_argument. A list default is copied for every instance."""
+    meta = dict(help=help, argparse=argparse_kw)
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def launch_block(doc: str) -> str:
+    """The indented lines under a module docstring's 'Launch:' line (the --help epilog)."""
+    lines, out, on = (doc or "").splitlines(), [], False
+    for line in lines:
+        if line.strip() == "Launch:":
+            on = True
+        elif on and line.strip() and not line[:1].isspace():
+            break
+        elif on:
+            out.append(line)
+    text = "\n".join(out).strip("\n")
+    return f"launch:\n{text}" if text else ""
+
+
+def parse_config(cls, argv=None, doc: str = "", positional=(), description: str | None = None):
+    """The config dataclass `cls` filled from the command line: one option per field (option()),
+    bool fields as --NAME / --no-NAME, int and float fields as finite numbers unless the option
+    names its own type; the names in `positional` are positional arguments. doc, the script's
+    module docstring, gives --help its description (the first line, unless `description` is
+    given) and epilog (the Launch: block). Returns (config, parser): parser.error reports a later
+    check the same way."""
+    lines = (doc or "").strip().splitlines()
+    ap = ArgParser(description=description or (lines[0] if lines else None), epilog=launch_block(doc),
+                   formatter_class=HelpFormatter)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        kw = dict(f.metadata.get("argparse", {}))
+        help_ = f.metadata.get("help", "")
+        typ = hints.get(f.name)
+        if type(None) in typing.get_args(typ):         # Optional[X] (None: a default filled in later)
+            typ = next(t for t in typing.get_args(typ) if t is not type(None))
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if f.name in positional:
+            ap.add_argument(f.name, help=help_, **kw)
+        elif typ is bool:
+            act = ap.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=default,
+                                  action=argparse.BooleanOptionalAction, help=help_)
+            act.help = help_                              # without the default BooleanOptionalAction appends
+        else:
+            if "action" not in kw and "type" not in kw:
+                kw["type"] = number(typ) if typ in (int, float) else str
+            ap.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=default, help=help_, **kw)
+    return cls(**vars(ap.parse_args(argv))), ap
 
 
 def number(kind=float, lo=None, hi=None, above=False, keep=None):
@@ -1680,6 +1783,48 @@ def device_name(text):
     raise argparse.ArgumentTypeError(f"{text!r}: choose auto, cpu, cuda or cuda:N")
 
 
+def pick_device(name: str = "auto") -> torch.device:
+    """--device: auto (cuda when available, else cpu), cpu, cuda or cuda:N, checked: a CUDA device
+    that is not there is a one-line SolverError."""
+    try:
+        name = device_name(name)
+    except argparse.ArgumentTypeError as e:
+        raise SolverError(f"--device {e}") from None
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise SolverError(f"--device {name} requested but CUDA is not available")
+        if ":" in name and int(name.split(":")[1]) >= torch.cuda.device_count():
+            raise SolverError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
+    return torch.device(name)
+
+
+def grid_config(preset: str, nx: int = 0, ny: int = 0, nz: int = 0, det_index: int = -1, **overrides) -> Config:
+    """The preset's Config with a command line's grid (0 keeps the preset's nx, ny, nz; -1 its
+    detection plane), checked. A detection plane that does not fit the grid is a one-line error
+    that names --det-index (a preset's own index is never moved to fit)."""
+    over = {k: v for k, v in dict(nx=nx, ny=ny, nz=nz).items() if v}
+    cfg = Config.preset(preset, **over, **({} if det_index == -1 else dict(det_index=det_index)), **overrides)
+    if not 1 <= cfg.det_index <= cfg.nz - 1:
+        whose = f" (the {preset} preset's)" if det_index == -1 else ""
+        raise SolverError(f"--det-index {cfg.det_index}{whose} does not fit nz = {cfg.nz}: give --det-index "
+                          f"1..{cfg.nz - 1}")
+    cfg.check()
+    return cfg
+
+
+def git_commit() -> str | None:
+    """The project's commit (40 hex digits, '-dirty' when the tree differs from it), or None."""
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=40"],
+                             cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True,
+                             timeout=10)
+        return out.stdout.strip() or None
+    except Exception:
+        return None
+
+
 def new_dirs(path) -> list:
     """The folders that os.makedirs(path) would create, deepest first (for discard_new_dirs)."""
     out, p = [], os.path.abspath(path)
@@ -1701,7 +1846,7 @@ def discard_new_dirs(dirs):
             break
 
 
-def claim_run_folder(path, outputs, resume, overwrite, state, other="another --out"):
+def claim_run_folder(path, outputs, resume, overwrite, state, other="another --run-name"):
     """Check a run's output folder before anything is written there.
 
     outputs: the file names (glob patterns) a run of this script leaves in the folder; state:
@@ -1760,29 +1905,51 @@ def strict_json(x):
 # ----------------------------------------------------------------------------------
 # Command line: spin up an uncontrolled channel and gather statistics
 # ----------------------------------------------------------------------------------
+num = number
+
+
 @dataclass
 class RunArgs:
-    preset: str = "mfu"          # grid preset: paper, mfu or demo
-    time: float = 300.0          # simulated time units to run after the initial field
-    stats_from: float = -1.0     # start accumulating statistics at this time (-1: half-way)
-    out: str = "runs/channel"    # output folder (summary.json, field.h5, profiles.npz)
-    init: str = ""               # initial field: '' (laminar + trip), an HDF5 from save_field, or a CaNS fld.bin
-    tile: tuple = (1, 1)         # tile the initial field (ty, tx) times in y, x (mfu -> paper: 4 4)
-    batch: int = 1               # independent flows advanced together
-    seed: int = 0                # seed of the trip noise
-    device: str = "auto"         # cuda, cpu or auto
-    dtype: str = "float32"       # float32 or float64
-    nz: int = 0                  # override the preset's wall-normal cells (0: keep)
-    gr: float = -1.0             # override the preset's stretching (-1: keep)
-    grid: str = ""               # explicit wall-normal grid file (Config.grid_file), e.g. CaNS's data/grid.bin
-    forcing: str = "exact"       # bulk forcing: exact (U_b = 1 to round-off) or cans (CaNS's f = 1 - <u*>)
-    explicit_z: bool = False     # fully explicit diffusion instead of Crank-Nicolson in z
-    poisson: str = "auto"        # auto, eig, sweep, thomas or scan
-    compile: bool = False        # torch.compile on the CPU too (on CUDA it is always on): ~3x faster after ~40 s
-    flow_chunk: int = 0          # flows stepped together (0 = auto: one at a time on CUDA for paper-size grids)
-    save_every: float = 50.0     # write field.h5 every this many time units (resumable)
-    resume: bool = False         # continue from OUT/field.h5 (an error if it is absent)
-    overwrite: bool = False      # replace the run already in OUT
+    preset: str = option("mfu", "grid preset: paper (256x256x100), mfu (64x64x100) or demo (32x32x48)",
+                         choices=tuple(PRESETS))
+    time: float = option(300.0, "simulated time units to run (the total, counted from the initial field, when "
+                         "resuming)", type=num(float, lo=0, above=True))
+    stats_from: float = option(-1.0, "time (in this run) from which statistics are accumulated; -1 = half-way",
+                               type=num(float, lo=0, keep=-1.0))
+    run_name: str = option("", "run folder RUNS_DIR/NAME: summary.json, field.h5 (+.xmf), profiles.npz "
+                           "(default: channel_PRESET)")
+    runs_dir: str = option("runs", "parent folder of the run folders")
+    init: str = option("", "initial field: an .h5 from this solver or a CaNS fld.bin (default: the laminar "
+                       "profile + a trip)")
+    tile: tuple = option((1, 1), "tile the initial field TY TX times in y and x (mfu onto paper: 4 4)",
+                         type=num(int, lo=1), nargs=2, metavar=("TY", "TX"))
+    batch: int = option(1, "number of independent flows advanced together in one tensor", type=num(int, lo=1))
+    seed: int = option(0, "seed of the transition trip")
+    device: str = option("auto", "cuda, cuda:N, cpu or auto (cuda when available)", type=device_name)
+    dtype: str = option("float32", "float32 or float64", choices=("float32", "float64"))
+    nz: int = option(0, "override the preset's wall-normal cell count (>= 4; 0 keeps it)", type=num(int, lo=4, keep=0))
+    gr: float = option(-1.0, "override the preset's wall-normal stretching (>= 0, 0 = uniform; -1 keeps it)",
+                       type=num(float, lo=0, keep=-1.0))
+    det_index: int = option(-1, "detection plane, CaNS 1-based index k (u at zc[k-1], w at zf[k]): only recorded "
+                            "in the field files of an uncontrolled run; -1 keeps the preset's",
+                            type=num(int, lo=1, keep=-1))
+    grid: str = option("", "explicit wall-normal grid instead of the gr stretching: CaNS's grid.bin or grid.out, a "
+                       "field .h5 of this solver, a .npy or a text file of the nz+1 faces; an --init or --resume "
+                       "field run on an explicit grid keeps it unless --grid, --nz or --gr is given")
+    forcing: str = option("exact", "bulk forcing: exact (U_b held at 1 to round-off) or cans (CaNS's f = 1 - <u*>, "
+                          "U_b ~1e-10 off)", choices=("exact", "cans"))
+    explicit_z: bool = option(False, "treat wall-normal diffusion explicitly (default: Crank-Nicolson)")
+    poisson: str = option("auto", "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig "
+                          "(dense eigen-basis), sweep (Thomas, compiled with the solver), thomas (eager loop) or scan "
+                          "(associative scans)", choices=("auto", "eig", "sweep", "thomas", "scan"))
+    compile: bool = option(False, "torch.compile the stencils on the CPU as well (always on with CUDA); pays off "
+                           "after a few hundred steps")
+    flow_chunk: int = option(0, "flows per pass of the step's kernels, the batch stepped slab after slab; 0 = auto "
+                             "(one flow at a time for grids of >= 2^22 points on CUDA, else the whole batch)",
+                             type=num(int, lo=0))
+    save_every: float = option(50.0, "time units between restart files (field.h5)", type=num(float, lo=0, above=True))
+    resume: bool = option(False, "continue from RUNS_DIR/NAME/field.h5 (an error if there is none)")
+    overwrite: bool = option(False, "start afresh in a run folder that holds a previous run, removing its files")
 
 
 # what a run leaves in its folder (claim_run_folder); field.h5 is the state --resume continues
@@ -1790,68 +1957,13 @@ RUN_OUTPUTS = ("field.h5", "field.h5.xmf", "field.h5.coords.h5", "summary.json",
 
 
 def _parse(argv=None) -> RunArgs:
-    ap = ArgParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    helps = {
-        "preset": "grid preset: paper (256x256x100), mfu (64x64x100) or demo (32x32x48)",
-        "time": "simulated time units to run (the total, counted from the initial field, when resuming)",
-        "stats_from": "time (in this run) from which statistics are accumulated; -1 = half-way",
-        "out": "output folder; writes summary.json, field.h5 (+.xmf), profiles.npz",
-        "init": "initial field: empty = laminar + trip; an .h5 from this solver; or a CaNS fld.bin",
-        "tile": "tile the initial field TY TX times in y and x (mfu onto paper: 4 4)",
-        "batch": "number of independent flows advanced together in one tensor",
-        "seed": "seed of the transition trip",
-        "device": "cuda, cuda:N, cpu or auto (cuda when available)",
-        "dtype": "float32 or float64",
-        "nz": "override the preset's wall-normal cell count (>= 4; 0 keeps it)",
-        "gr": "override the preset's wall-normal stretching (>= 0, 0 = uniform; -1 keeps it)",
-        "grid": "explicit wall-normal grid instead of the gr stretching: CaNS's grid.bin or grid.out, a field .h5 "
-                "of this solver, a .npy or a text file of the nz+1 faces; an --init or --resume field run on an "
-                "explicit grid keeps it unless --grid, --nz or --gr is given",
-        "forcing": "bulk forcing: exact (U_b held at 1 to round-off) or cans (CaNS's f = 1 - <u*>, U_b ~1e-10 off)",
-        "explicit_z": "treat wall-normal diffusion explicitly (default: Crank-Nicolson)",
-        "poisson": "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig (dense eigen-basis), "
-                   "sweep (Thomas, compiled with the solver), thomas (eager loop) or scan (associative scans)",
-        "compile": "torch.compile the stencils on the CPU as well (always on with CUDA); pays off after a few "
-                   "hundred steps",
-        "flow_chunk": "flows per pass of the step's kernels, the batch stepped slab after slab; 0 = auto (one flow "
-                      "at a time for grids of >= 2^22 points on CUDA, else the whole batch)",
-        "save_every": "time units between restart files",
-        "resume": "continue from OUT/field.h5 (an error if there is none)",
-        "overwrite": "start afresh in an OUT that holds a previous run, removing its files",
-    }
-    kinds = dict(
-        preset=dict(choices=tuple(PRESETS)), time=dict(type=number(float, lo=0, above=True)),
-        stats_from=dict(type=number(float, lo=0, keep=-1.0)), batch=dict(type=number(int, lo=1)),
-        seed=dict(type=number(int)), device=dict(type=device_name), dtype=dict(choices=("float32", "float64")),
-        nz=dict(type=number(int, lo=4, keep=0)), gr=dict(type=number(float, lo=0, keep=-1.0)),
-        poisson=dict(choices=("auto", "eig", "sweep", "thomas", "scan")), flow_chunk=dict(type=number(int, lo=0)),
-        forcing=dict(choices=("exact", "cans")),
-        save_every=dict(type=number(float, lo=0, above=True)))
-    for f in dataclasses.fields(RunArgs):
-        if f.type in ("bool", bool):
-            ap.add_argument("--" + f.name, action="store_true", help=helps[f.name])
-        elif f.name == "tile":
-            ap.add_argument("--tile", type=number(int, lo=1), nargs=2, default=(1, 1), metavar=("TY", "TX"),
-                            help=helps["tile"])
-        else:
-            ap.add_argument("--" + f.name, **kinds.get(f.name, dict(type=str)), default=f.default, help=helps[f.name])
-    a = RunArgs(**vars(ap.parse_args(argv)))
+    a, ap = parse_config(RunArgs, argv, __doc__)
     a.tile = tuple(a.tile)
+    a.run_name = a.run_name or f"channel_{a.preset}"
     if a.stats_from >= 0 and a.stats_from > a.time:
-        ap.error(f"--stats_from {a.stats_from:g} is after the end of the run (--time {a.time:g}): "
+        ap.error(f"--stats-from {a.stats_from:g} is after the end of the run (--time {a.time:g}): "
                  "no statistics would be gathered")
     return a
-
-
-def pick_device(name: str) -> str:
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise SolverError(f"--device {name} requested but CUDA is not available")
-        if ":" in name and int(name.split(":")[1]) >= torch.cuda.device_count():
-            raise SolverError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
-    return name
 
 
 def explicit_source(src: dict | None) -> bool:
@@ -1903,7 +2015,7 @@ def initial_flow(a: RunArgs, cfg: Config, device, dtype) -> Channel:
 
 def main(argv=None):
     a = _parse(argv)
-    made = new_dirs(a.out)
+    made = new_dirs(os.path.join(a.runs_dir, a.run_name))
     try:
         return _run(a)
     finally:
@@ -1914,24 +2026,22 @@ def _run(a: RunArgs) -> int:
     from tqdm import tqdm
     device = pick_device(a.device)
     dtype = {"float32": torch.float32, "float64": torch.float64}[a.dtype]
+    out = os.path.join(a.runs_dir, a.run_name)
     over = {}
-    if a.nz:
-        over["nz"] = a.nz
     if a.gr != -1:
         over["gr"] = a.gr
     if a.grid:
         over["grid_file"] = a.grid
     if a.compile:
         over["compile"] = True
-    cfg = Config.preset(a.preset, implicit_z=not a.explicit_z, poisson=a.poisson, flow_chunk=a.flow_chunk,
-                        forcing=a.forcing, **over)
-    cfg.check()
+    cfg = grid_config(a.preset, nz=a.nz, det_index=a.det_index, implicit_z=not a.explicit_z, poisson=a.poisson,
+                      flow_chunk=a.flow_chunk, forcing=a.forcing, **over)
     if a.tile != (1, 1) and not a.init:
         raise SolverError("--tile needs an --init field to tile")
     if a.init and not a.resume and not a.init.endswith(".bin") and not os.path.isfile(a.init):
         raise SolverError(f"field file not found: {a.init}")
-    ckpt = os.path.join(a.out, "field.h5")
-    stale = claim_run_folder(a.out, RUN_OUTPUTS, a.resume, a.overwrite, "field.h5")
+    ckpt = os.path.join(out, "field.h5")
+    stale = claim_run_folder(out, RUN_OUTPUTS, a.resume, a.overwrite, "field.h5")
     run = {}
     if a.resume:
         f = load_field(ckpt)
@@ -1947,8 +2057,8 @@ def _run(a: RunArgs) -> int:
     else:
         flow = initial_flow(a, cfg, device, dtype)
     for name in stale:                                  # --overwrite: the inputs are good, the old run goes
-        os.remove(os.path.join(a.out, name))
-    os.makedirs(a.out, exist_ok=True)
+        os.remove(os.path.join(out, name))
+    os.makedirs(out, exist_ok=True)
     nsteps = int(round(a.time / cfg.dt))
     if flow.nstep > nsteps:
         raise SolverError(f"{ckpt} is at t={flow.t:.3f}, past --time {a.time:g}: give the total time to reach")
@@ -2021,15 +2131,13 @@ def _run(a: RunArgs) -> int:
                    stats_samples=flow.stats.n, stats_time=n_dpdx * cfg.dt)
     if flow.stats.n:
         pr = flow.stats.profiles()
-        tmp = _atomic_path(os.path.join(a.out, "profiles.npz"))
-        with open(tmp, "wb") as fh:                     # a handle: savez would append .npz
-            np.savez(fh, zc=flow.grid.zc, zf=flow.grid.zf, nu=cfg.nu, u_tau=u_tau, **pr)
-        os.replace(tmp, os.path.join(a.out, "profiles.npz"))
+
+        def write(tmp):
+            with open(tmp, "wb") as fh:                 # a handle: savez would append .npz
+                np.savez(fh, zc=flow.grid.zc, zf=flow.grid.zf, nu=cfg.nu, u_tau=u_tau, **pr)
+        atomic_write(os.path.join(out, "profiles.npz"), write)
     summary = strict_json(summary)
-    tmp = _atomic_path(os.path.join(a.out, "summary.json"))
-    with open(tmp, "w") as fh:
-        json.dump(summary, fh, indent=2, allow_nan=False)
-    os.replace(tmp, os.path.join(a.out, "summary.json"))
+    write_json(os.path.join(out, "summary.json"), summary)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("bulk_velocity", "max_divergence")},
                      allow_nan=False))
     return 0
@@ -2042,5 +2150,5 @@ if __name__ == "__main__":
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
-        print("interrupted: the last restart file in --out continues with --resume", file=sys.stderr)
+        print("interrupted: the last restart file in the run folder continues with --resume", file=sys.stderr)
         sys.exit(130)

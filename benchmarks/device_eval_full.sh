@@ -6,7 +6,7 @@
 # machine: the checkpoint is too large to carry back). Without trained
 # policies, random-init ones stand in (the cost does not depend on the weights).
 # Needs runs/fields/paper_field.h5 (e.g. solver.py --preset paper --init runs/fields/mfu_field.h5
-# --tile 4 4 --time 0.425 --out runs/paper_tile; carry runs/fields).
+# --tile 4 4 --time 0.425 --run-name paper_tile; carry runs/fields).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 R=$OUT/r; mkdir -p $R

@@ -42,7 +42,7 @@ fi
 [ -f runs/random_policy.pt ] || python -c "import policy as P; P.save_policy('runs/random_policy.pt', P.PolicyNet(), {'note': 'random init, timing only'})"
 if [ "${ES:-1}" = 1 ] || [ "${EVAL:-0}" = 1 ] || [ "${PAPEROPP:-0}" = 1 ]; then
   timeout ${TILE_S:-150} python solver.py --preset paper --init runs/fields/mfu_field.h5 --tile 4 4 --time ${TILE_T:-0.085} \
-    --out runs/paper_tile --overwrite > $R/tile.log 2>&1; el "tile rc=$?"
+    --run-name paper_tile --overwrite > $R/tile.log 2>&1; el "tile rc=$?"
   cp runs/paper_tile/field.h5 runs/fields/paper_field.h5
 fi
 if [ "${ES:-1}" = 1 ]; then

@@ -327,3 +327,35 @@ def test_checkpoint_errors(tmp_path):
         policy.save_policy(tmp_path / "bad_meta.pt", net, {"when": datetime.datetime(2026, 1, 1)})
     assert not (tmp_path / "bad_meta.pt").exists() and not (tmp_path / "bad_meta.pt.tmp").exists()
     assert issubclass(policy.CheckpointError, ValueError)
+
+
+def test_checkpoint_written_with_the_old_smoothing_name_loads(tmp_path):
+    """Files written before PolicyConfig.smoothing_width had that name store it as 'sigma'."""
+    net = policy.PolicyNet()
+    path = tmp_path / "old.pt"
+    policy.save_policy(path, net, {})
+    ck = torch.load(path, weights_only=True)
+    ck["config"]["sigma"] = ck["config"].pop("smoothing_width")
+    torch.save(ck, path)
+    loaded, _ = policy.load_policy(path)
+    assert loaded.cfg == net.cfg
+
+
+def test_penalties_and_metrics_are_the_formulas_of_both_stages():
+    """One definition of the four action penalties, their weighted sum, DR and net saving, to the bit."""
+    g = torch.Generator().manual_seed(5)
+    a, prev = (torch.rand(3, 4, 4, generator=g, dtype=torch.float64) * 2 - 1 for _ in range(2))
+    t = policy.penalty_terms(a, prev)
+    assert list(t) == list(policy.PENALTIES)
+    assert torch.equal(t["temporal"], ((a - prev) ** 2).mean((-2, -1)))
+    assert torch.equal(t["spatial"], ((a - a.roll(1, -1)) ** 2 + (a - a.roll(1, -2)) ** 2).mean((-2, -1)))
+    assert torch.equal(t["mean"], a.mean((-2, -1)) ** 2) and torch.equal(t["energy"], (a ** 2).mean((-2, -1)))
+    assert "temporal" not in policy.penalty_terms(a)        # an episode's first actuation
+    lam = (0.025, 0.05, 2.0, 0.1)
+    assert torch.equal(policy.penalty(t, *lam), lam[0] * t["temporal"] + lam[1] * t["spatial"]
+                       + lam[2] * t["mean"] + lam[3] * t["energy"])
+    q = torch.tensor(0.3, dtype=torch.float64)
+    assert torch.equal(policy.penalty(t, *lam, start=-q), -q + lam[0] * t["temporal"] + lam[1] * t["spatial"]
+                       + lam[2] * t["mean"] + lam[3] * t["energy"])
+    assert policy.drag_reduction(-0.75, -1.0) == 0.25
+    assert policy.net_saving(policy.expenditure(0.7, 0.1, 1.0), 1.0) == (1.0 - (0.7 + 0.1 / 1.0)) / 1.0

@@ -388,8 +388,8 @@ def test_bad_grid_and_files(tmp_path):
 def test_cli_runs_and_reports(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo",
-                        "--time", "0.3", "--stats_from", "0.1", "--save_every", "100", "--device", "cpu",
-                        "--out", str(out)],
+                        "--time", "0.3", "--stats-from", "0.1", "--save-every", "100", "--device", "cpu",
+                        "--runs-dir", str(tmp_path), "--run-name", "run"],
                        capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr
     s = json.load(open(out / "summary.json"))
@@ -397,10 +397,11 @@ def test_cli_runs_and_reports(tmp_path):
               "sim_time", "ms_per_step", "device", "dtype", "grid"):
         assert k in s, k
     assert os.path.isfile(out / "field.h5")
-    # statistics start at --stats_from even when no restart file falls in between
+    # statistics start at --stats-from even when no restart file falls in between
     assert s["stats_samples"] >= 1 and os.path.isfile(out / "profiles.npz")
     r = subprocess.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo",
-                        "--init", str(tmp_path / "nope.h5"), "--out", str(out)],
+                        "--init", str(tmp_path / "nope.h5"), "--runs-dir", str(tmp_path),
+                        "--run-name", "run"],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "error: field file not found" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
@@ -449,7 +450,8 @@ def test_cli_reports_a_blow_up_at_its_step_and_keeps_no_restart_of_it(tmp_path):
     S.save_field(str(tmp_path / "bad.h5"), f)
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
-                        "--time", "2", "--save_every", "1", "--init", str(tmp_path / "bad.h5"), "--out", str(out)],
+                        "--time", "2", "--save-every", "1", "--init", str(tmp_path / "bad.h5"),
+                        "--runs-dir", str(tmp_path), "--run-name", "run"],
                        capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 2, r.stderr
     err = [ln for ln in r.stderr.replace("\r", "\n").splitlines() if ln.startswith("error:")]
@@ -460,15 +462,15 @@ def test_cli_reports_a_blow_up_at_its_step_and_keeps_no_restart_of_it(tmp_path):
 def test_cli_refuses_a_previous_run_unless_resumed_or_overwritten(tmp_path):
     out = tmp_path / "run"
     base = [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
-            "--time", "0.034", "--out", str(out)]
+            "--time", "0.034", "--runs-dir", str(tmp_path), "--run-name", "run"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     assert subprocess.run(base, capture_output=True, env=env).returncode == 0
     first = json.load(open(out / "summary.json"))
     r = subprocess.run(base, capture_output=True, text=True, env=env)
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "--overwrite" in r.stderr, r.stderr
     assert json.load(open(out / "summary.json")) == first     # untouched
-    r = subprocess.run(base[:-4] + ["--time", "0.068", "--out", str(out), "--resume"], capture_output=True,
-                       text=True, env=env)
+    r = subprocess.run(base[:-6] + ["--time", "0.068", *base[-4:], "--resume"], capture_output=True, text=True,
+                       env=env)
     assert r.returncode == 0 and json.load(open(out / "summary.json"))["steps"] == 8, r.stderr
     r = subprocess.run(base + ["--overwrite"], capture_output=True, text=True, env=env)
     assert r.returncode == 0 and json.load(open(out / "summary.json"))["steps"] == 4, r.stderr
@@ -499,12 +501,13 @@ def test_regrid_z_keeps_a_smooth_profile():
 def test_cli_resume_equals_uninterrupted(tmp_path):
     """A run continued with --resume reports the same statistics as one run straight through."""
     base = [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
-            "--dtype", "float64", "--stats_from", "0.1", "--save_every", "0.085"]
+            "--dtype", "float64", "--stats-from", "0.1", "--save-every", "0.085"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run(base + ["--time", "0.34", "--out", str(tmp_path / "a")], capture_output=True, text=True, env=env)
+    base += ["--runs-dir", str(tmp_path)]
+    r = subprocess.run(base + ["--time", "0.34", "--run-name", "a"], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     for t, extra in (("0.17", []), ("0.34", ["--resume"])):
-        r = subprocess.run(base + ["--time", t, "--out", str(tmp_path / "b"), *extra], capture_output=True,
+        r = subprocess.run(base + ["--time", t, "--run-name", "b", *extra], capture_output=True,
                            text=True, env=env)
         assert r.returncode == 0, r.stderr
     sa, sb = (json.load(open(tmp_path / d / "summary.json")) for d in "ab")
@@ -842,7 +845,7 @@ def test_restart_carries_its_explicit_grid(tmp_path):
     np.savetxt(str(tmp_path / "faces.txt"), zf, fmt="%.17g")
     run = str(tmp_path / "run")
     args = ["--preset", "demo", "--device", "cpu", "--dtype", "float64", "--time", "0.017",
-            "--save_every", "100", "--out", run]
+            "--save-every", "100", "--runs-dir", str(tmp_path), "--run-name", "run"]
     assert S.main(args + ["--grid", str(tmp_path / "faces.txt"), "--forcing", "cans"]) == 0
     fld = S.load_field(os.path.join(run, "field.h5"))
     assert np.array_equal(fld["grid"]["zf"], zf) and fld["config"]["forcing"] == "cans"
