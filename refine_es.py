@@ -6,20 +6,22 @@ policy's 48,833 parameters is refined on the large channel by mirrored-sampling 
 closed-loop flow episode from the same turbulent initial state: 8 actuations of
 settling, then 70 scored actuations (29.75 time units) of 50 solver steps each.
 
-    python refine_es.py                                   # CPU demo (< 10 min on 2 cores)
-    python refine_es.py --preset paper                    # the paper's set-up, one GPU
-    python refine_es.py --preset paper --objective net_saving --name unreg   # Appendix A
-    torchrun --nproc_per_node 4 refine_es.py --preset paper                  # 4 GPUs
+Launch:
+    python refine_es.py                                   # CPU demo (< 10 min on 2 cores), runs/es_demo_dr_seed0
+    python refine_es.py --preset paper --warm-start policies/gru_marl_mfu.pt    # the paper's set-up, one GPU
+    python refine_es.py --preset paper --objective net_saving --run-name unreg  # Appendix A
+    torchrun --nproc_per_node 4 refine_es.py --preset paper                    # 4 GPUs
     torchrun --nnodes 2 --nproc_per_node 8 --rdzv_backend c10d --rdzv_endpoint HOST:29500 \\
-        refine_es.py --preset paper                                         # 2 nodes
+        refine_es.py --preset paper                                           # 2 nodes
     python refine_es.py --preset paper --resume           # continue runs/NAME after a kill
     python refine_es.py --preset paper --overwrite        # start runs/NAME afresh (else it is refused)
+    python refine_es.py --help                            # every flag
 
 On one GPU the candidates run side by side in the solver's batch dimension (chunks of
 --chunk), with one population-batched policy forward per actuation. Under torchrun each
 rank evaluates a slice of the population; the noise is regenerated from seeds on every
 rank, so only fitness scalars travel, and the result equals the single-process run.
-Outputs under runs/NAME/: es_log.jsonl (one line per candidate), es_summary.json,
+Outputs under RUNS_DIR/NAME/ (runs/NAME by default): es_log.jsonl (one line per candidate), es_summary.json,
 es_curve.png, policy checkpoints (mean, best, deployed) and es_state.pt (resume).
 Generations are numbered from 1 in all of them and on the screen. A generation in which no
 candidate is valid (every one blew up or tripped the relaminarisation guard) stops the run
@@ -27,7 +29,6 @@ with an error: it has no gradient, and nothing of it is deployed.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -46,114 +47,76 @@ import solver as S
 ROOT = os.path.dirname(os.path.abspath(__file__))
 
 
+num = S.number
+
+
 @dataclass
 class Args:
-    preset: str = "auto"          # solver grid: paper, mfu, demo; auto = paper on CUDA, demo on CPU
-    name: str = ""                # run name: outputs in runs/NAME (default es_PRESET_OBJECTIVE_seedS)
-    init: str = ""                # initial turbulent field (solver.py HDF5; member 0); default per preset
-    warm_start: str = ""          # policy checkpoint to refine; default policies/gru_marl_mfu.pt
-    pairs: int = 12               # n mirrored pairs: 2n candidates per generation
-    population: int = 0           # alternatively the population size 2n (must be even; 0: use pairs)
-    sigma: float = 0.02           # perturbation scale of the parameters
-    lr: float = 0.01              # Adam step size on the mean
-    l2: float = 0.005             # weight decay, L2 added to the ES gradient before Adam (Salimans)
-    generations: int = 8          # generations to run
-    settle: int = 8               # actuations of settling before scoring
-    score: int = 70               # scored actuations (70 x 0.425 = 29.75 time units)
-    steps_per_action: int = 50    # solver steps per actuation (dt 0.0085: 0.425 time units)
-    objective: str = "dr"         # dr: DR minus the four penalties (Eq. fitness); net_saving: Appendix A
-    lam_t: float = 0.025          # temporal penalty weight <(Delta_t a)^2>
-    lam_s: float = 0.05           # spatial penalty weight <(Delta_x a)^2 + (Delta_y a)^2>
-    lam_0: float = 2.0            # mean penalty weight <abar^2>
-    lam_e: float = 0.1            # amplitude penalty weight <a^2>
-    tolerance: float = 0.0005     # deployed = lowest penalty among candidates within this of the best fitness
-    guard_rms: float = 0.5        # relaminarisation guard: u' rms at z_d below this x the uncontrolled value
-    guard_dr: float = 0.6         # ... or DR over the last 10 scored actuations above this
-    reset_every: int = 16         # GRU hidden-state reset every K actuations (reference: 16)
-    chunk: int = 0                # candidates per solver batch (0: all of this rank's at once)
-    seed: int = 0                 # base seed of the perturbations
-    device: str = "auto"          # cuda, cpu or auto
-    dtype: str = "float32"        # solver and policy precision
-    grid: str = ""                # override the preset grid 'NX,NY,NZ' (tests, studies)
-    resume: bool = False          # continue from runs/NAME/es_state.pt (an error if it is absent)
-    overwrite: bool = False       # start afresh in a runs/NAME that holds a previous run
-    allow_pickle: bool = False    # allow checkpoints that need arbitrary unpickling (trusted files only)
-
-
-HELP = {
-    "preset": "solver grid: paper (256x256x100), mfu (64x64x100), demo (32x32x48); auto = paper on CUDA, demo on CPU",
-    "name": "run name; outputs go to runs/NAME (default es_PRESET_OBJECTIVE_seedS)",
-    "init": "initial turbulent field (HDF5 from solver.py, member 0); default runs/fields/PRESET_field.h5, "
-            "or data/demo_field.h5 for the demo",
-    "warm_start": "policy checkpoint (policy.py format) whose parameters are refined; default "
-                  "policies/gru_marl_mfu.pt (the demo falls back to a seeded random policy if it is absent)",
-    "pairs": "n mirrored pairs m +- sigma xi_k; the population is 2n",
-    "population": "population size 2n instead of --pairs (must be even: candidates come in mirrored pairs)",
-    "sigma": "Gaussian perturbation scale of the parameters",
-    "lr": "Adam step size on the mean",
-    "l2": "L2 weight decay coefficient added to the (ascent) gradient estimate before Adam, as in Salimans et al. "
-          "2017, whose Adam step 0.01 and L2 coefficient 0.005 these defaults are",
-    "generations": "number of generations",
-    "settle": "actuations of settling before scoring starts",
-    "score": "scored actuations per candidate",
-    "steps_per_action": "solver steps per actuation interval",
-    "objective": "dr: DR less the four penalties of Eq. (fitness); net_saving: (E0-E)/E0 with the wall power (Appendix A)",
-    "lam_t": "weight of the temporal penalty <(Delta_t a)^2>",
-    "lam_s": "weight of the spatial penalty <(Delta_x a)^2 + (Delta_y a)^2>",
-    "lam_0": "weight of the mean penalty <abar^2>",
-    "lam_e": "weight of the amplitude penalty <a^2>",
-    "tolerance": "deployed vector = lowest penalty among candidates within this of the best fitness of the run",
-    "guard_rms": "relaminarisation guard: flag a candidate whose u' rms at z_d over the last 10 scored actuations "
-                 "falls below this fraction of the uncontrolled value",
-    "guard_dr": "... or whose DR over the last 10 scored actuations exceeds this",
-    "reset_every": "zero the GRU hidden state every K actuations (0: never); the reference implementation uses 16",
-    "chunk": "candidates per solver batch on one device (0: all of this rank's candidates at once)",
-    "seed": "base seed; perturbation k of generation g is drawn from seed (seed, g, k)",
-    "device": "cuda, cpu or auto (under torchrun each rank takes its LOCAL_RANK's GPU)",
-    "dtype": "float32 or float64",
-    "grid": "override the preset grid as NX,NY,NZ",
-    "resume": "continue from runs/NAME/es_state.pt (same seed and device give the same result; an error if "
-              "there is none)",
-    "overwrite": "start afresh in a runs/NAME that holds a previous run, removing its files",
-    "allow_pickle": "load checkpoints that need arbitrary unpickling (only for files you trust)",
-}
+    # --- run ---------------------------------------------------------------------------------------
+    preset: str = S.option("auto", "solver grid: paper (256x256x100), mfu (64x64x100), demo (32x32x48); auto = "
+                           "paper on CUDA, demo on CPU", choices=("auto", *S.PRESETS))
+    run_name: str = S.option("", "run folder RUNS_DIR/NAME (default: es_PRESET_OBJECTIVE_seedS)")
+    runs_dir: str = S.option("runs", "parent folder of the run folders")
+    init: str = S.option("", "initial turbulent field (HDF5 from solver.py, member 0) (default: "
+                         "runs/fields/PRESET_field.h5, or data/demo_field.h5 for the demo)")
+    warm_start: str = S.option("", "policy checkpoint (policy.py format) whose parameters are refined (default: "
+                               "policies/gru_marl_mfu.pt; the demo falls back to a seeded random policy if it is "
+                               "absent)")
+    device: str = S.option("auto", "cuda, cuda:N, cpu or auto (cuda when available); under torchrun each rank "
+                           "takes its LOCAL_RANK's GPU", type=S.device_name)
+    dtype: str = S.option("float32", "solver and policy precision: float32 or float64", choices=("float32", "float64"))
+    seed: int = S.option(0, "base seed; perturbation k of generation g is drawn from seed (seed, g, k)")
+    resume: bool = S.option(False, "continue from RUNS_DIR/NAME/es_state.pt (same seed and device give the same "
+                            "result; an error if there is none)")
+    overwrite: bool = S.option(False, "start afresh in a run folder that holds a previous run, removing its files")
+    allow_pickle: bool = S.option(False, "load checkpoints that need arbitrary unpickling (only for files you trust)")
+    # --- grid (0 / -1 keep the preset's) -------------------------------------------------------------
+    nx: int = S.option(0, "override the preset's streamwise cells (0 keeps it)", type=num(int, lo=4, keep=0))
+    ny: int = S.option(0, "override the preset's spanwise cells (0 keeps it)", type=num(int, lo=4, keep=0))
+    nz: int = S.option(0, "override the preset's wall-normal cells (0 keeps it)", type=num(int, lo=4, keep=0))
+    det_index: int = S.option(-1, "detection plane, CaNS 1-based index k (u at zc[k-1], w at zf[k]); -1 keeps the "
+                              "preset's, which must then fit --nz", type=num(int, lo=1, keep=-1))
+    # --- the evolution strategy ----------------------------------------------------------------------
+    pairs: int = S.option(12, "n mirrored pairs m +- sigma xi_k; the population is 2n", type=num(int, lo=1))
+    population: int = S.option(0, "population size 2n instead of --pairs (must be even: candidates come in mirrored "
+                               "pairs; 0: use --pairs)", type=num(int, lo=0))
+    sigma: float = S.option(0.02, "Gaussian perturbation scale of the parameters", type=num(float, lo=0, above=True))
+    lr: float = S.option(0.01, "Adam step size on the mean", type=num(float, lo=0, above=True))
+    l2: float = S.option(0.005, "L2 weight decay coefficient added to the (ascent) gradient estimate before Adam, "
+                         "as in Salimans et al. 2017, whose Adam step 0.01 and L2 coefficient 0.005 these defaults "
+                         "are", type=num(float, lo=0))
+    generations: int = S.option(8, "number of generations", type=num(int, lo=1))
+    chunk: int = S.option(0, "candidates per solver batch on one device (0: all of this rank's candidates at once)",
+                          type=num(int, lo=0))
+    # --- the episode and its score -------------------------------------------------------------------
+    settle: int = S.option(8, "actuations of settling before scoring starts", type=num(int, lo=0))
+    score: int = S.option(70, "scored actuations per candidate (70 x 0.425 = 29.75 time units)", type=num(int, lo=2))
+    steps_per_actuation: int = S.option(50, "solver steps per actuation interval (dt 0.0085: 0.425 time units)",
+                                        type=num(int, lo=1))
+    reset_every: int = S.option(16, "zero the GRU hidden state every K actuations (0: never); the reference "
+                                "implementation uses 16", type=num(int, lo=0))
+    objective: str = S.option("dr", "dr: DR less the four penalties of Eq. (fitness); net_saving: (E0-E)/E0 with "
+                              "the wall power (Appendix A)", choices=("dr", "net_saving"))
+    lambda_t: float = S.option(0.025, "weight of the temporal penalty <(Delta_t a)^2>", type=num(float, lo=0))
+    lambda_s: float = S.option(0.05, "weight of the spatial penalty <(Delta_x a)^2 + (Delta_y a)^2>",
+                               type=num(float, lo=0))
+    lambda_0: float = S.option(2.0, "weight of the mean penalty <abar^2>", type=num(float, lo=0))
+    lambda_e: float = S.option(0.1, "weight of the energy penalty <a^2>", type=num(float, lo=0))
+    tolerance: float = S.option(0.0005, "deployed vector = lowest penalty among candidates within this of the best "
+                                "fitness of the run", type=num(float, lo=0))
+    guard_rms: float = S.option(0.5, "relaminarisation guard: flag a candidate whose u' rms at z_d over the last 10 "
+                                "scored actuations falls below this fraction of the uncontrolled value",
+                                type=num(float, lo=0))
+    guard_dr: float = S.option(0.6, "... or whose DR over the last 10 scored actuations exceeds this",
+                               type=num(float))
 
 
 class ESError(Exception):
     """Bad input or a failed run: one line on stderr ('error: ...'), exit status 2."""
 
 
-def grid_arg(text):
-    """--grid NX,NY,NZ: three positive integers ('' keeps the preset's grid)."""
-    if not text:
-        return ""
-    parts = [p.strip() for p in text.split(",")] if text.strip() else []
-    if len(parts) != 3 or not all(p.isdigit() and int(p) > 0 for p in parts):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected NX,NY,NZ, three positive integers (e.g. 32,32,48)")
-    return ",".join(parts)
-
-
-num = S.number
-KINDS = dict(
-    preset=dict(choices=("auto", *S.PRESETS)), pairs=dict(type=num(int, lo=1)), population=dict(type=num(int, lo=0)),
-    sigma=dict(type=num(float, lo=0, above=True)), lr=dict(type=num(float, lo=0, above=True)),
-    l2=dict(type=num(float, lo=0)), generations=dict(type=num(int, lo=1)), settle=dict(type=num(int, lo=0)),
-    score=dict(type=num(int, lo=2)), steps_per_action=dict(type=num(int, lo=1)),
-    objective=dict(choices=("dr", "net_saving")), lam_t=dict(type=num(float, lo=0)), lam_s=dict(type=num(float, lo=0)),
-    lam_0=dict(type=num(float, lo=0)), lam_e=dict(type=num(float, lo=0)), tolerance=dict(type=num(float, lo=0)),
-    guard_rms=dict(type=num(float, lo=0)), guard_dr=dict(type=num(float)), reset_every=dict(type=num(int, lo=0)),
-    chunk=dict(type=num(int, lo=0)), seed=dict(type=num(int)), device=dict(choices=("auto", "cpu", "cuda")),
-    dtype=dict(choices=("float32", "float64")), grid=dict(type=grid_arg))
-
-
 def parse_args(argv=None) -> Args:
-    ap = S.ArgParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Args):
-        if f.type in ("bool", bool):
-            ap.add_argument("--" + f.name, action="store_true", help=HELP[f.name])
-        else:
-            ap.add_argument("--" + f.name, **KINDS.get(f.name, dict(type=str)), default=f.default, help=HELP[f.name])
-    a = Args(**vars(ap.parse_args(argv)))
+    a, ap = S.parse_config(Args, argv, __doc__)
     if a.population:
         if a.population % 2 or a.population < 2:
             ap.error(f"--population {a.population} must be even and >= 2 (mirrored pairs)")
@@ -222,18 +185,15 @@ class Evaluator:
                 t1 = time.time()
             # check=False: the controllers are mean-free by construction, and the check would stop the
             # whole run at a blown-up member's NaN wall field (that member is flagged by flow.healthy)
-            ww, act, log = P.actuate(flow, ctrl, a.steps_per_action, check=False)
+            ww, act, log = P.actuate(flow, ctrl, a.steps_per_actuation, check=False)
             scored = j >= a.settle
             if scored:
                 acc["dpdx"] += log["dpdx"].mean(0)
                 acc["wall_power"] += log["wall_power"].mean(0)
                 acc["ke_flux"] += log["ke_flux"].mean(0)
-                if act is not None:
-                    a64 = act.double()
-                    acc["pen_e"] += (a64 ** 2).mean((-2, -1))
-                    acc["pen_0"] += a64.mean((-2, -1)) ** 2
-                    acc["pen_s"] += ((a64 - a64.roll(1, -1)) ** 2 + (a64 - a64.roll(1, -2)) ** 2).mean((-2, -1))
-                    acc["pen_t"] += ((a64 - prev) ** 2).mean((-2, -1))
+                if act is not None:                      # no temporal term without a previous actuation
+                    for name, term in P.penalty_terms(act.double(), prev).items():
+                        acc[PEN_KEYS[name]] += term
                 if j >= a.settle + a.score - n_last:
                     acc["dpdx_last"] += log["dpdx"].mean(0)
                     acc["urms_last"] += flow.detection_plane()[0].double().pow(2).mean((-2, -1)).sqrt()
@@ -249,15 +209,19 @@ class Evaluator:
         return out
 
 
+# the episode's score keys of policy.penalty_terms' terms (es_log.jsonl and analyze.py read them so)
+PEN_KEYS = dict(temporal="pen_t", spatial="pen_s", mean="pen_0", energy="pen_e")
+
+
 def fitness_from_scores(s: dict, ref: dict, a: Args) -> dict:
-    """DR, penalties, net saving, guard and the fitness for one batch of scores."""
-    dr = 1.0 - s["dpdx"] / ref["dpdx"]
-    pen = a.lam_t * s["pen_t"] + a.lam_s * s["pen_s"] + a.lam_0 * s["pen_0"] + a.lam_e * s["pen_e"]
-    p0 = -ref["dpdx"]                                   # U_b = 1
-    e = -s["dpdx"] + s["wall_power"] / 1.0              # E = P_p + W_w / H, H = 1
-    net = (p0 - e) / p0
+    """DR, penalties, net saving, guard and the fitness for one batch of scores. The episode keeps
+    the window means of dp/dx and the wall power alone, so its pumping power is -<dp/dx> U_b with
+    U_b = 1 (held by the solver) and H = 1."""
+    dr = P.drag_reduction(s["dpdx"], ref["dpdx"])
+    pen = P.penalty({name: s[k] for name, k in PEN_KEYS.items()}, a.lambda_t, a.lambda_s, a.lambda_0, a.lambda_e)
+    net = P.net_saving(P.expenditure(-s["dpdx"], s["wall_power"], 1.0), -ref["dpdx"])
     guard = ((s["urms_last"] < a.guard_rms * ref["urms_last"])
-             | (1.0 - s["dpdx_last"] / ref["dpdx_last"] > a.guard_dr))
+             | (P.drag_reduction(s["dpdx_last"], ref["dpdx_last"]) > a.guard_dr))
     fit = dr - pen if a.objective == "dr" else net
     return dict(fitness=fit, dr=dr, penalty=pen, net_saving=net, guard=guard,
                 **{k: s[k] for k in ("pen_t", "pen_s", "pen_0", "pen_e", "wall_power", "ke_flux")},
@@ -267,18 +231,19 @@ def fitness_from_scores(s: dict, ref: dict, a: Args) -> dict:
 # ----------------------------------------------------------------------------------
 # Set-up helpers: device, distributed, inputs
 # ----------------------------------------------------------------------------------
-def setup_distributed(want_cuda: bool):
-    """(rank, world, device): torchrun sets WORLD_SIZE; NCCL on GPUs, gloo on CPUs."""
+def setup_distributed(device: torch.device):
+    """(rank, world, device): torchrun sets WORLD_SIZE; NCCL on GPUs (rank r on cuda:LOCAL_RANK),
+    gloo on CPUs; one process keeps the --device it was given."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1:
-        dist.init_process_group("nccl" if want_cuda else "gloo")
+        cuda = device.type == "cuda"
+        dist.init_process_group("nccl" if cuda else "gloo")
         rank = dist.get_rank()
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        device = torch.device(f"cuda:{local}") if want_cuda else torch.device("cpu")
-        if want_cuda:
+        if cuda:
+            device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
             torch.cuda.set_device(device)
         return rank, world, device
-    return 0, 1, torch.device("cuda" if want_cuda else "cpu")
+    return 0, 1, device
 
 
 def resolve_preset(a: Args, on_cuda: bool) -> tuple[str, str]:
@@ -300,7 +265,7 @@ def load_init(path: str, cfg, a: Args) -> dict:
     return {k: torch.as_tensor(np.asarray(f[k][0])) for k in ("u", "v", "w", "p")}
 
 
-PICKLE_HINT = "if you trust its source, pass --allow_pickle"
+PICKLE_HINT = "if you trust its source, pass --allow-pickle"
 
 
 def load_warm_start(path: str, a: Args, demo: bool):
@@ -319,8 +284,24 @@ ES_OUTPUTS = ("es_state.pt", "es_state.pt.tmp", "es_log.jsonl", "es_summary.json
               "policy_mean.pt", "policy_best.pt", "policy_deployed.pt")
 STATE_KEYS = ("mean", "adam", "history", "records", "means", "ref", "generation")
 # settings a resumed run must share with the run it continues (--generations may grow)
-SAME_ON_RESUME = ("pairs", "sigma", "lr", "l2", "seed", "objective", "settle", "score", "steps_per_action",
-                  "lam_t", "lam_s", "lam_0", "lam_e", "reset_every", "grid", "dtype")
+SAME_ON_RESUME = ("pairs", "sigma", "lr", "l2", "seed", "objective", "settle", "score", "steps_per_actuation",
+                  "lambda_t", "lambda_s", "lambda_0", "lambda_e", "reset_every", "nx", "ny", "nz", "det_index", "dtype")
+# settings of es_state.pt files written before the flags were renamed: old name -> new name
+OLD_NAMES = dict(name="run_name", steps_per_action="steps_per_actuation", lam_t="lambda_t", lam_s="lambda_s",
+                 lam_0="lambda_0", lam_e="lambda_e")
+
+
+def saved_settings(st: dict) -> dict:
+    """The settings an es_state.pt was made with, in this version's names (an earlier state's
+    lam_t ... are lambda_t ..., its grid 'NX,NY,NZ' is nx, ny, nz)."""
+    saved = dict(st.get("args")) if isinstance(st.get("args"), dict) else {}
+    for old, new in OLD_NAMES.items():
+        if old in saved:
+            saved.setdefault(new, saved.pop(old))
+    if "grid" in saved:
+        sizes = [int(v) for v in str(saved.pop("grid") or "0,0,0").split(",")]
+        saved.update(zip(("nx", "ny", "nz"), sizes))
+    return saved
 
 
 def load_es_state(path: str, a: Args, d: int) -> dict:
@@ -336,23 +317,16 @@ def load_es_state(path: str, a: Args, d: int) -> dict:
     if not isinstance(g, int) or g < 0 or len(st["means"]) != g or len(st["history"]) != g:
         raise ESError(f"{path}: inconsistent state (generation {g}, {len(st['means'])} means, "
                       f"{len(st['history'])} history entries)")
-    saved = st.get("args") if isinstance(st.get("args"), dict) else {}
-    diff = [f"--{k} {saved[k]} (given {getattr(a, k)})" for k in SAME_ON_RESUME
+    saved = saved_settings(st)
+    diff = [f"--{k.replace('_', '-')} {saved[k]} (given {getattr(a, k)})" for k in SAME_ON_RESUME
             if k in saved and saved[k] != getattr(a, k)]
     if diff:
         raise ESError(f"{path} was made with other settings: {'; '.join(diff)}; resume with those, "
-                      "or start another --name")
+                      "or start another --run-name")
     if g and min(r["generation"] for r in st["records"]) == 0:   # an earlier 0-based state: number from 1
         for r in st["records"] + st["history"]:
             r["generation"] += 1
     return st
-
-
-def atomic_write(path: str, text: str):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def plot_curve(out: str, hist: list):
@@ -371,10 +345,8 @@ def plot_curve(out: str, hist: list):
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlim(min(g) - 0.5, max(g) + 0.5)
     fig.legend(loc="outside upper center", ncol=2, frameon=False)   # above the axes, never on the data
-    tmp = os.path.join(out, "es_curve.tmp.png")
-    fig.savefig(tmp, dpi=130)
+    S.atomic_write(os.path.join(out, "es_curve.png"), lambda tmp: fig.savefig(tmp, dpi=130, format="png"))
     plt.close(fig)
-    os.replace(tmp, os.path.join(out, "es_curve.png"))
 
 
 def _here(path: str) -> str:
@@ -384,17 +356,21 @@ def _here(path: str) -> str:
     return os.path.relpath(full, cwd) if os.path.commonpath([full, cwd]) == cwd else full
 
 
-def next_command(preset: str, cfg, init_path: str, out: str) -> str:
+def next_command(a: Args, preset: str, cfg, init_path: str, out: str) -> str:
     """The evaluate.py command that takes the deployed policy on to the four-case comparison."""
-    cmd = ["python", _here(os.path.join(ROOT, "evaluate.py")), "--domain", preset, "--init", _here(init_path),
+    cmd = ["python", _here(os.path.join(ROOT, "evaluate.py")), "--preset", preset, "--init", _here(init_path),
            "--es", _here(os.path.join(out, "policy_deployed.pt"))]
     base = S.Config.preset(preset)
     for k in ("nx", "ny", "nz", "det_index"):
         if getattr(cfg, k) != getattr(base, k):
             cmd += [f"--{k.replace('_', '-')}", str(getattr(cfg, k))]
+    if a.steps_per_actuation != Args.steps_per_actuation:
+        cmd += ["--steps-per-actuation", str(a.steps_per_actuation)]
     if preset == "demo":                                # the short CPU windows of evaluate.py's own demo
         cmd += ["--device", "cpu", "--window-learnt", "4.25", "--window-baseline", "2.125", "--block-min", "0.5"]
-    return " ".join(cmd + ["--out", _here(os.path.join("runs", "eval_" + os.path.basename(out)))])
+    if os.path.normpath(a.runs_dir) != "runs":
+        cmd += ["--runs-dir", _here(a.runs_dir)]
+    return " ".join(cmd + ["--run-name", "eval_" + os.path.basename(out)])
 
 
 # ----------------------------------------------------------------------------------
@@ -413,26 +389,22 @@ def main(argv=None):
 
 
 def run(a: Args, argv=None) -> int:
-    if a.device == "cuda" and not torch.cuda.is_available():
-        raise ESError("--device cuda requested but CUDA is not available")
-    want_cuda = a.device == "cuda" or (a.device == "auto" and torch.cuda.is_available())
-    preset, why = resolve_preset(a, want_cuda)
+    device = S.pick_device(a.device)
+    preset, why = resolve_preset(a, device.type == "cuda")
     if a.preset == "auto" and preset == "demo":          # a newcomer's first run: small and quick
-        given = {t.split("=")[0][2:] for t in (sys.argv[1:] if argv is None else argv) if t.startswith("--")}
+        given = {t.split("=")[0][2:].replace("-", "_") for t in (sys.argv[1:] if argv is None else argv)
+                 if t.startswith("--")}
+        if "population" in given:
+            given.add("pairs")
         for k, v in dict(pairs=2, generations=3, settle=2, score=6, sigma=0.1).items():
             if k not in given:
                 setattr(a, k, v)
     dtype = {"float32": torch.float32, "float64": torch.float64}[a.dtype]
-    over = {}
-    if a.grid:
-        nx, ny, nz = (int(v) for v in a.grid.split(","))
-        over = dict(nx=nx, ny=ny, nz=nz, det_index=min(S.PRESETS[preset]["det_index"], max(1, nz - 1)))
-    cfg = S.Config.preset(preset, **over)
-    cfg.check()
+    cfg = S.grid_config(preset, a.nx, a.ny, a.nz, a.det_index)
     if cfg.nx % 4 or cfg.ny % 4:
         raise ESError(f"the 4-cell patch does not divide the {cfg.nx}x{cfg.ny} wall grid")
-    name = a.name or f"es_{preset}_{a.objective}_seed{a.seed}"
-    out = os.path.join("runs", name)
+    a.run_name = a.run_name or f"es_{preset}_{a.objective}_seed{a.seed}"
+    out = os.path.join(a.runs_dir, a.run_name)
     init_path = a.init or (os.path.join(ROOT, "data", "demo_field.h5") if preset == "demo"
                            else os.path.join("runs", "fields", f"{preset}_field.h5"))
     warm_path = a.warm_start or os.path.join(ROOT, "policies", "gru_marl_mfu.pt")
@@ -442,10 +414,10 @@ def run(a: Args, argv=None) -> int:
     m0 = P.get_flat(net).double()
     d = m0.numel()
     state_path = os.path.join(out, "es_state.pt")
-    stale = S.claim_run_folder(out, ES_OUTPUTS, a.resume, a.overwrite, "es_state.pt", other="another --name")
+    stale = S.claim_run_folder(out, ES_OUTPUTS, a.resume, a.overwrite, "es_state.pt")
     st = load_es_state(state_path, a, d) if a.resume else None
 
-    rank, world, device = setup_distributed(want_cuda)
+    rank, world, device = setup_distributed(device)
     made = S.new_dirs(out)
     try:
         if rank == 0:
@@ -565,10 +537,9 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_m
                          n_flagged=pop - len(ok), seconds=time.time() - t0,
                          sec_per_actuation=sum(e.sec_per_actuation for e in evaluators.values())))
         if rank == 0:
-            torch.save(dict(mean=mean.detach().clone(), adam=opt.state_dict(), history=hist, records=records,
-                            means=means, ref=ref, generation=gen, args=dataclasses.asdict(a)),
-                       state_path + ".tmp")
-            os.replace(state_path + ".tmp", state_path)
+            state = dict(mean=mean.detach().clone(), adam=opt.state_dict(), history=hist, records=records,
+                         means=means, ref=ref, generation=gen, args=dataclasses.asdict(a))
+            S.atomic_write(state_path, lambda tmp: torch.save(state, tmp))
             write_outputs(out, a, cfg, preset, hist, records, means, mean.detach(), net, warm_meta, ref, d, init_path)
         h = hist[-1]
         log(f"generation {gen}: best fitness {h['best_fitness']:.4f}, mean DR {h['mean_dr']:.4f}, "
@@ -584,13 +555,13 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_m
         log(f"outputs in {out}: es_summary.json (per-generation fitness and DR, the deployed candidate), "
             "es_curve.png (the refinement curve), es_log.jsonl (every candidate), policy_deployed.pt (the controller "
             "to evaluate), policy_best.pt, policy_mean.pt, es_state.pt (for --resume)")
-        log(f"next: {next_command(preset, cfg, init_path, out)}")
+        log(f"next: {next_command(a, preset, cfg, init_path, out)}")
     return 0
 
 
 def write_outputs(out, a, cfg, preset, hist, records, means, mean, net, warm_meta, ref, d, init_path):
     """es_log.jsonl, es_summary.json, es_curve.png and the mean/best/deployed policies."""
-    atomic_write(os.path.join(out, "es_log.jsonl"),
+    S.write_text(os.path.join(out, "es_log.jsonl"),
                  "".join(json.dumps(S.strict_json(r), allow_nan=False) + "\n" for r in records))
     ok = [r for r in records if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])]
     best = max(ok, key=lambda r: r["fitness"])           # every generation has a valid candidate
@@ -619,7 +590,7 @@ def write_outputs(out, a, cfg, preset, hist, records, means, mean, net, warm_met
                    best={k: best[k] for k in ("generation", "index", "fitness", "dr", "penalty", "net_saving")},
                    deployed={k: deployed[k] for k in ("generation", "index", "fitness", "dr", "penalty",
                                                        "net_saving", "wall_power")})
-    atomic_write(os.path.join(out, "es_summary.json"), json.dumps(S.strict_json(summary), indent=1, allow_nan=False))
+    S.write_json(os.path.join(out, "es_summary.json"), summary)
     plot_curve(out, hist)
 
 

@@ -70,10 +70,10 @@ def tiny_field(tmp_path_factory):
 
 
 def es_cmd(d, name, *extra, gens=2):
-    return [sys.executable, os.path.join(ROOT, "refine_es.py"), "--preset", "demo", "--grid", "16,16,12",
-            "--init", str(d / "tiny.h5"), "--pairs", "2", "--generations", str(gens), "--settle", "1",
-            "--score", "3", "--steps_per_action", "4", "--sigma", "0.1", "--device", "cpu",
-            "--name", name, *extra]
+    return [sys.executable, os.path.join(ROOT, "refine_es.py"), "--preset", "demo", "--nx", "16", "--ny", "16",
+            "--nz", "12", "--init", str(d / "tiny.h5"), "--pairs", "2", "--generations", str(gens), "--settle", "1",
+            "--score", "3", "--steps-per-actuation", "4", "--sigma", "0.1", "--device", "cpu",
+            "--run-name", name, *extra]
 
 
 def run(cmd, cwd):
@@ -97,7 +97,7 @@ def test_outputs_and_resume_after_kill_equals_uninterrupted(tiny_field):
     assert len(lines) == 12 and {"fitness", "dr", "pen_t", "pen_s", "pen_0", "pen_e", "penalty",
                                  "net_saving", "wall_power", "guard"} <= set(lines[0])
     # kill during generation 2, then resume
-    p = subprocess.Popen(es_cmd(d, "killed", "--steps_per_action", "40", gens=3), cwd=d, env=ENV,
+    p = subprocess.Popen(es_cmd(d, "killed", "--steps-per-actuation", "40", gens=3), cwd=d, env=ENV,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     state = d / "runs" / "killed" / "es_state.pt"
     t0 = time.time()
@@ -107,8 +107,8 @@ def test_outputs_and_resume_after_kill_equals_uninterrupted(tiny_field):
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert torch.load(state, weights_only=True)["generation"] < 3
-    run(es_cmd(d, "killed", "--steps_per_action", "40", "--resume", gens=3), d)
-    run(es_cmd(d, "straight", "--steps_per_action", "40", gens=3), d)
+    run(es_cmd(d, "killed", "--steps-per-actuation", "40", "--resume", gens=3), d)
+    run(es_cmd(d, "straight", "--steps-per-actuation", "40", gens=3), d)
     assert torch.equal(final_mean(d, "killed"), final_mean(d, "straight"))
     a = [json.loads(x) for x in open(d / "runs" / "killed" / "es_log.jsonl")]
     b = [json.loads(x) for x in open(d / "runs" / "straight" / "es_log.jsonl")]
@@ -211,7 +211,7 @@ def test_one_numbering_of_generations_and_strict_json(tiny_field):
     assert f"deployed: generation {dep['generation']}, candidate {dep['index']}," in r.stdout
     assert "es_curve.png" in r.stdout and "es_summary.json" in r.stdout
     nxt = [ln for ln in r.stdout.splitlines() if ln.startswith("next: python")]
-    assert len(nxt) == 1 and "evaluate.py --domain demo" in nxt[0] and "--nx 16 --ny 16 --nz 12" in nxt[0]
+    assert len(nxt) == 1 and "evaluate.py --preset demo" in nxt[0] and "--nx 16 --ny 16 --nz 12" in nxt[0]
     assert "runs/numbering/policy_deployed.pt" in nxt[0]
     # the deployed policy is the logged candidate it names
     _, meta = __import__("policy").load_policy(str(d / "runs" / "numbering" / "policy_deployed.pt"))
@@ -220,7 +220,7 @@ def test_one_numbering_of_generations_and_strict_json(tiny_field):
 
 @pytest.mark.parametrize("extra,msg", [(["--population", "5"], "must be even"),
                                        (["--sigma", "0"], "must be > 0"),
-                                       (["--warm_start", "nope.pt"], "not found")])
+                                       (["--warm-start", "nope.pt"], "not found")])
 def test_bad_arguments(tiny_field, extra, msg):
     r = subprocess.run(es_cmd(tiny_field, "bad", *extra), cwd=tiny_field, env=ENV, capture_output=True,
                        text=True, timeout=300)
@@ -233,7 +233,7 @@ def test_warm_start_from_a_policy_file_with_metadata(tiny_field):
     import policy as P
     d = tiny_field
     P.save_policy(str(d / "pre.pt"), P.PolicyNet(), {"command": "pretrain_marl.py", "episodes": 3})
-    run(es_cmd(d, "warm", "--warm_start", str(d / "pre.pt"), gens=1), d)
+    run(es_cmd(d, "warm", "--warm-start", str(d / "pre.pt"), gens=1), d)
     _, meta = P.load_policy(str(d / "runs" / "warm" / "policy_deployed.pt"))
     assert meta["warm_command"] == "pretrain_marl.py" and meta["warm_episodes"] == 3
     assert meta["stage"] == "refine_es"
@@ -248,3 +248,24 @@ def test_newcomer_command_runs_the_demo_and_the_fitness_rises(tmp_path):
     assert "the CPU demo" in r.stdout
     s = json.load(open(tmp_path / "runs" / "es_demo_dr_seed0" / "es_summary.json"))
     assert len(s["best_fitness"]) == 3 and s["best_fitness"][-1] > s["best_fitness"][0]
+
+
+def test_resume_reads_a_state_made_before_the_flags_were_renamed(tiny_field):
+    """An es_state.pt whose settings carry the earlier names (lam_t, steps_per_action, grid 'NX,NY,NZ',
+    name) resumes; one whose settings differ from the command line is refused, in the new flag names."""
+    d = tiny_field
+    run(es_cmd(d, "old", gens=1), d)
+    path = d / "runs" / "old" / "es_state.pt"
+    st = torch.load(path, weights_only=True)
+    args = st["args"]
+    for new, old in (("lambda_t", "lam_t"), ("lambda_s", "lam_s"), ("lambda_0", "lam_0"), ("lambda_e", "lam_e"),
+                     ("steps_per_actuation", "steps_per_action"), ("run_name", "name")):
+        args[old] = args.pop(new)
+    args["grid"] = ",".join(str(args.pop(k)) for k in ("nx", "ny", "nz"))
+    del args["det_index"], args["runs_dir"]
+    torch.save(st, path)
+    r = subprocess.run(es_cmd(d, "old", "--resume", "--lambda-e", "0.3", gens=2), cwd=d, env=ENV,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--lambda-e 0.1 (given 0.3)" in r.stderr, r.stderr
+    run(es_cmd(d, "old", "--resume", gens=2), d)
+    assert torch.load(path, weights_only=True)["generation"] == 2
