@@ -17,8 +17,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEMO_FIELD = os.path.join(ROOT, "data", "demo_field.h5")
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": "", "MPLBACKEND": "Agg", "PYTHONPATH": ROOT}
 
-EVAL = ["--domain", "demo", "--init", DEMO_FIELD, "--device", "cpu", "--cases", "noctrl", "--no-progress",
-        "--out", "runs/e"]
+EVAL = ["--preset", "demo", "--init", DEMO_FIELD, "--device", "cpu", "--cases", "noctrl", "--no-progress",
+        "--run-name", "e"]
 ES = "runs/es_demo_dr_seed0"       # the run folder of `python refine_es.py` on a CPU
 
 
@@ -109,21 +109,25 @@ CASES = [
      _torch_file(f"{ES}/es_state.pt", {"args": argparse.Namespace(a=1)}), "pass --allow-pickle"),
     ("eval-device", "evaluate.py", EVAL + ["--device", "foo"], None, "--device"),
     ("eval-dtype", "evaluate.py", EVAL + ["--dtype", "float16"], None, "invalid choice: 'float16'"),
-    ("eval-domain", "evaluate.py", EVAL + ["--domain", "huge"], None, "invalid choice"),
+    ("eval-preset", "evaluate.py", EVAL + ["--preset", "huge"], None, "invalid choice"),
+    ("eval-old-flag", "evaluate.py", EVAL + ["--domain", "demo"], None, "unrecognized arguments: --domain"),
+    ("eval-det-index", "evaluate.py", EVAL + ["--det-index", "48"], None, "--det-index 48 does not fit nz = 48"),
+    ("eval-det-index-zero", "evaluate.py", EVAL + ["--det-index", "0"], None, "--det-index 0: must be >= 1"),
     ("eval-snapshots", "evaluate.py", EVAL + ["--snapshots", "-1"], None, "--snapshots -1"),
     ("eval-settle", "evaluate.py", EVAL + ["--settle", "-5"], None, "--settle -5"),
-    ("eval-spinup", "evaluate.py", EVAL + ["--spinup", "-3"], None, "--spinup -3"),
+    ("eval-spinup", "evaluate.py", EVAL + ["--spinup-time", "-3"], None, "--spinup-time -3"),
     ("eval-window", "evaluate.py", EVAL + ["--window-baseline", "0"], None, "--window-baseline"),
     ("eval-init-corrupt", "evaluate.py", EVAL + ["--init", "bad.h5"], _garbage("bad.h5"), "corrupt"),
     ("eval-policy-pickled", "evaluate.py", EVAL + ["--cases", "noctrl,es", "--es", "pickled.pt"],
      _pickled_policy("pickled.pt"), "only weights-only files are read"),
-    ("eval-resume-nothing", "evaluate.py", ["--resume", "--out", "runs/e"], None, "--resume: no runs/e/checkpoint.pt"),
+    ("eval-resume-nothing", "evaluate.py", ["--resume", "--run-name", "e"], None, "--resume: no runs/e/checkpoint.pt"),
+    ("eval-resume-no-name", "evaluate.py", ["--resume"], None, "--resume needs --run-name"),
     ("eval-previous-run", "evaluate.py", EVAL, _touch("runs/e/summary.json", "runs/e/stats_noctrl.h5"),
      "holds a previous run"),
     ("eval-unfinished-run", "evaluate.py", EVAL, _touch("runs/e/checkpoint.pt"), "--resume to continue it"),
-    ("eval-resume-missing-keys", "evaluate.py", ["--resume", "--out", "runs/e"],
+    ("eval-resume-missing-keys", "evaluate.py", ["--resume", "--run-name", "e"],
      _torch_file("runs/e/checkpoint.pt", {"config": {}}), "not an evaluate.py checkpoint"),
-    ("eval-resume-pickled", "evaluate.py", ["--resume", "--out", "runs/e"],
+    ("eval-resume-pickled", "evaluate.py", ["--resume", "--run-name", "e"],
      _torch_file("runs/e/checkpoint.pt", {"config": argparse.Namespace(a=1)}), "only weights-only files"),
 ]
 

@@ -1,6 +1,7 @@
 """Tests of evaluate.py: the statistics helpers on synthetic data with known answers, then the
 script itself on a tiny CPU channel (16x16x16, 10 steps per actuation, 2-3 actuations per case)
 in-process, and its error paths as subprocesses."""
+import dataclasses
 import json
 import math
 import os
@@ -53,12 +54,17 @@ def inputs(tmp_path_factory):
 
 
 def argv(inputs, out, *extra):
-    return ["--domain", "demo", "--nx", "16", "--ny", "16", "--nz", "16", "--det-index", "5",
+    return ["--preset", "demo", "--nx", "16", "--ny", "16", "--nz", "16", "--det-index", "5",
             "--device", "cpu", "--dtype", "float64", "--init", str(inputs / "init.h5"),
             "--gru-marl", str(inputs / "gru_marl.pt"), "--es", str(inputs / "es.pt"),
-            "--steps-per-action", str(STEPS), "--settle", str(T_ACT), "--window-baseline", str(2 * T_ACT),
+            "--steps-per-actuation", str(STEPS), "--settle", str(T_ACT), "--window-baseline", str(2 * T_ACT),
             "--window-learnt", str(3 * T_ACT), "--block-min", str(T_ACT), "--snapshots", "2",
-            "--no-progress", "--out", str(out), *extra]
+            "--no-progress", *run_flags(out), *extra]
+
+
+def run_flags(out):
+    """--runs-dir and --run-name of the run folder `out`."""
+    return ["--runs-dir", str(out.parent), "--run-name", out.name]
 
 
 @pytest.fixture(scope="module")
@@ -285,7 +291,7 @@ def test_resume_equals_uninterrupted(inputs, run_dir, tmp_path):
     assert E.main(argv(inputs, out, "--stop-after", "2")) == 0
     assert os.path.isfile(out / "checkpoint.pt") and not os.path.exists(out / "summary.json")
     assert E.main(argv(inputs, out)) == 2  # refuses to overwrite an unfinished run
-    assert E.main(["--out", str(out), "--resume", "--no-progress"]) == 0
+    assert E.main([*run_flags(out), "--resume", "--no-progress"]) == 0
     a, b = flat_numbers(summary(run_dir)["cases"]), flat_numbers(summary(out)["cases"])
     assert a.keys() == b.keys() and len(a) > 80
     for k in a:
@@ -398,20 +404,39 @@ def test_checkpoint_errors_name_no_foreign_flags(tmp_path, capsys):
     out.mkdir()
     import argparse
     torch.save({"config": {}, "x": argparse.Namespace(a=1)}, out / "checkpoint.pt")
-    assert E.main(["--out", str(out), "--resume", "--no-progress"]) == 2
+    assert E.main([*run_flags(out), "--resume", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "pickled Python objects" in err, err
     assert "allow_pickle" not in err and "weights_only" not in err and "\x1b" not in err
     torch.save({"config": {}}, out / "checkpoint.pt")
-    assert E.main(["--out", str(out), "--resume", "--no-progress"]) == 2
+    assert E.main([*run_flags(out), "--resume", "--no-progress"]) == 2
     assert "not an evaluate.py checkpoint: missing it" in capsys.readouterr().err
+
+
+def test_resume_reads_a_checkpoint_made_before_the_flags_were_renamed(inputs, tmp_path):
+    """A checkpoint whose settings carry the earlier names (domain, steps_per_action, spinup,
+    checkpoint_every, out, det_index 0 = the preset's) resumes under the new ones."""
+    out = tmp_path / "old"
+    args = argv(inputs, out, "--cases", "noctrl", "--det-index", "-1", "--stop-after", "1")
+    assert E.main(args) == 0
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    c = ck["config"]
+    for new, old in (("preset", "domain"), ("steps_per_actuation", "steps_per_action"), ("spinup_time", "spinup"),
+                     ("save_every", "checkpoint_every")):
+        c[old] = c.pop(new)
+    c["det_index"], c["out"] = 0, str(out)
+    del c["run_name"], c["runs_dir"]
+    torch.save(ck, out / "checkpoint.pt")
+    assert E.main([*run_flags(out), "--resume", "--no-progress"]) == 0
+    s = summary(out)
+    assert s["preset"] == "demo" and s["det_index"] == 10 and s["config"]["steps_per_actuation"] == STEPS
 
 
 def test_help_documents_every_flag():
     r = subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--help"],
                        capture_output=True, text=True)
     assert r.returncode == 0
-    for f in E.fields(E.Config):
+    for f in dataclasses.fields(E.Config):
         assert "--" + f.name.replace("_", "-") in r.stdout, f.name
 
 
