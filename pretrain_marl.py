@@ -63,6 +63,8 @@ Launch:
     python pretrain_marl.py --preset mfu --run-name mfu_marl --time-budget 470   # one chunk; then
     python pretrain_marl.py --run-name mfu_marl --resume --time-budget 470       # ... the next ones
     python pretrain_marl.py --run-name mfu_marl --resume --episodes 60           # extend
+    python pretrain_marl.py --preset mfu --run-name mfu_k15 --det-index 15        # another detection plane
+    python pretrain_marl.py --help                                              # every flag
     BUDGET=470 bash benchmarks/device_pretrain.sh                 # a chunk on a short GPU lease
 Outputs in runs/NAME/: log.jsonl, training_curve.png, checkpoint.pt, buffer.pt, summary.json,
 policy.pt (the actor when the invocation ended, policy.load_policy format; meta 'final' says
@@ -74,16 +76,14 @@ import json
 import math
 import os
 import random
-import subprocess
 import sys
 import time
 import typing
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
-from torch.serialization import get_unsafe_globals_in_checkpoint
 
 import policy as P
 import solver as S
@@ -93,8 +93,7 @@ T_START = time.perf_counter()
 DEMO_BANK = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "demo_field.h5")
 
 
-def arg(default, help):
-    return field(default=default, metadata={"help": help})
+arg = S.option   # a field of Args and its command-line option: the help is written once, here
 
 
 @dataclass
@@ -105,7 +104,9 @@ class Args:
     preset: str = arg("", "grid: demo (32x32x48, CPU-sized) or mfu (64x64x100, the paper's minimal "
                           "flow unit); '' = mfu with CUDA, demo without")
     solver: str = arg("", "solver.Config overrides 'key=value,...', e.g. 'nx=16,ny=16,nz=24,det_index=6'")
-    device: str = arg("auto", "cuda, cpu or auto")
+    det_index: int = arg(-1, "detection plane, CaNS 1-based index k (u at zc[k-1], w at zf[k]); -1 = the preset's "
+                             "(or --solver's det_index)", type=S.number(int, lo=1, keep=-1))
+    device: str = arg("auto", "cuda, cuda:N, cpu or auto (cuda when available)", type=S.device_name)
     dtype: str = arg("float32", "flow fields and networks: float32 or float64")
     threads: int = arg(1, "CPU torch threads (1 is fastest for these grids on a small shared box; 0 = torch default)")
     seed: int = arg(1, "seed of the networks, exploration noise, replay sampling and bank draws")
@@ -200,27 +201,7 @@ class ConfigError(ValueError):
 
 
 def parse_cli(argv=None):
-    import argparse
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(Args):
-        typ = next((t for t in typing.get_args(f.type) if t is not type(None)), f.type)
-        flag = "--" + f.name.replace("_", "-")
-        if typ is bool:
-            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=f.metadata["help"])
-        else:
-            ap.add_argument(flag, type=typ, default=f.default, help=f.metadata["help"])
-    return Args(**vars(ap.parse_args(argv)))
-
-
-def pick_device(name):
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("--device cuda requested but CUDA is not available")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise ConfigError(f"--device {name!r}: choose cuda, cpu or auto")
-    return torch.device(name)
+    return S.parse_config(Args, argv, __doc__)[0]
 
 
 def solver_config(args):
@@ -237,9 +218,12 @@ def solver_config(args):
                          else float(val) if "float" in typ else val)
         except ValueError:
             raise ConfigError(f"--solver {item!r}: {val!r} is not a valid {typ}") from None
-    cfg = S.Config.preset(args.preset, **over)
-    cfg.check()
-    return cfg
+    det = over.pop("det_index", -1)
+    if args.det_index != -1:
+        if det != -1 and det != args.det_index:
+            raise ConfigError(f"--det-index {args.det_index} and --solver det_index={det} disagree")
+        det = args.det_index
+    return S.grid_config(args.preset, det_index=det, **over)
 
 
 def resolve(args, device):
@@ -319,13 +303,8 @@ def int_list(s, name):
 
 
 # -------------------------------------------------------------------------------------------------
-# Networks: the zero-mean projection and the centralised critic (the actor is policy.PolicyNet)
+# Networks: the centralised critic (the actor is policy.PolicyNet; P(a) is policy.zero_mean)
 # -------------------------------------------------------------------------------------------------
-def zero_mean(a):
-    """P: a -> a - mean(a) over the patch grid (last two axes). Linear, so exactly differentiable."""
-    return a - a.mean((-2, -1), keepdim=True)
-
-
 def tile(a, patch):
     return a.repeat_interleave(patch, -2).repeat_interleave(patch, -1)
 
@@ -361,7 +340,7 @@ class Critic(nn.Module):
 
     def forward(self, uw, prev, a):
         x = torch.cat([uw / self.obs_scale, tile(prev, self.patch)[:, None],
-                       tile(zero_mean(a), self.patch)[:, None]], 1)
+                       tile(P.zero_mean(a), self.patch)[:, None]], 1)
         return torch.stack([q(x).squeeze(-1) for q in self.q])
 
 
@@ -527,14 +506,10 @@ class Learner:
         # episode, and the burn-in row K-1 enters without gradient
         j0 = max(K, 1)
         mt = (batch["steps_ok"][:, j0:W] & batch["rows_ok"][:, j0 - 1:W - 1]).to(obs.dtype)
-        terms = dict(
-            temporal=((act[:, j0:] - act[:, j0 - 1:W - 1]) ** 2).mean((-2, -1)).mul(mt).sum() / mt.sum().clamp(min=1),
-            spatial=avg(((at - at.roll(1, -1)) ** 2 + (at - at.roll(1, -2)) ** 2).mean((-2, -1))),
-            mean=avg(at.mean((-2, -1)) ** 2),
-            energy=avg((at ** 2).mean((-2, -1))))
+        terms = dict(temporal=P.temporal_penalty(act[:, j0:], act[:, j0 - 1:W - 1]).mul(mt).sum() / mt.sum().clamp(min=1),
+                     **{k: avg(v) for k, v in P.penalty_terms(at).items()})
         q_pi = avg(q)
-        loss = (-q_pi + a.lambda_t * terms["temporal"] + a.lambda_s * terms["spatial"]
-                + a.lambda_0 * terms["mean"] + a.lambda_e * terms["energy"])
+        loss = P.penalty(terms, a.lambda_t, a.lambda_s, a.lambda_0, a.lambda_e, start=-q_pi)
         # 0-d tensors, read once per episode: no host-device sync per gradient step
         return loss, dict(actor_loss=loss.detach(), q_pi=q_pi.detach(), **{k: v.detach() for k, v in terms.items()})
 
@@ -623,17 +598,18 @@ def save_bank(path, fields, cfg, attrs=None):
     """A compact bank: u, v, w (B0, Nz, Ny, Nx) as float16, gzip with byte shuffle (~14 MB for 8 mfu
     members), no pressure; load_bank projects it back to a divergence-free float64 state."""
     import h5py
-    tmp = path + ".tmp"
-    with h5py.File(tmp, "w") as h:
-        for k in "uvw":
-            a = fields[k].detach().cpu().numpy().astype(np.float16)
-            h.create_dataset(k, data=a, compression="gzip", compression_opts=4, shuffle=True,
-                             chunks=(1, *a.shape[1:]))
-        h.attrs["config"] = json.dumps(dataclasses.asdict(cfg))
-        h.attrs["layout"] = "compact bank: u, v, w float16 (B0, Nz, Ny, Nx) as solver.save_field; no p"
-        for k, v in (attrs or {}).items():
-            h.attrs[k] = v
-    os.replace(tmp, path)
+
+    def write(tmp):
+        with h5py.File(tmp, "w") as h:
+            for k in "uvw":
+                a = fields[k].detach().cpu().numpy().astype(np.float16)
+                h.create_dataset(k, data=a, compression="gzip", compression_opts=4, shuffle=True,
+                                 chunks=(1, *a.shape[1:]))
+            h.attrs["config"] = json.dumps(dataclasses.asdict(cfg))
+            h.attrs["layout"] = "compact bank: u, v, w float16 (B0, Nz, Ny, Nx) as solver.save_field; no p"
+            for k, v in (attrs or {}).items():
+                h.attrs[k] = v
+    S.atomic_write(path, write)
 
 
 def file_sha256(path):
@@ -695,8 +671,10 @@ def interval_metrics(log, dpdx0, lz, at="mean"):
     if at == "end":
         log = {k: v[-1:] for k, v in log.items()}
     pump = -(log["dpdx"] * log["u_bulk"]).mean(0)
-    dr = 1 - log["dpdx"].mean(0) / dpdx0
-    ns = 1 - (pump + log["wall_power"].mean(0) / lz) / (-dpdx0)   # P_p0 = -dpdx0 U_b, U_b = 1
+    dr = P.drag_reduction(log["dpdx"].mean(0), dpdx0)
+    # the reward's 1 - E / P_p0 (P_p0 = -dpdx0 U_b, U_b = 1): policy.net_saving's (E0 - E) / E0 in exact
+    # arithmetic, kept in this form so that the rewards of a checkpointed run stay the same to the bit
+    ns = 1 - P.expenditure(pump, log["wall_power"].mean(0), lz) / (-dpdx0)
     return dr, ns
 
 
@@ -813,12 +791,7 @@ def set_rng_state(s, rng):
 
 
 def _atomic_save(obj, path):
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    S.atomic_write(path, lambda tmp: torch.save(obj, tmp), fsync=True)
 
 
 def save_checkpoint(path, args, state, learner, rng):
@@ -841,8 +814,8 @@ def load_buffer(path, buffer, stamp, device):
     if not os.path.isfile(path):
         return False
     try:
-        b = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:
+        b = P.read_checkpoint(path, "replay buffer")
+    except P.CheckpointError:
         print(f"note: {path} is unreadable; the buffer refills")
         return False
     if not isinstance(b, dict) or b.get("format") != FORMAT + "-buffer" or b.get("stamp") != stamp:
@@ -860,31 +833,10 @@ def flush_due(args, episode):
 def load_checkpoint(path, allow_pickle=False):
     if not os.path.isfile(path):
         raise ConfigError(f"no checkpoint to resume at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        try:
-            unsafe = get_unsafe_globals_in_checkpoint(path)
-        except Exception:
-            unsafe = []
-        if not unsafe:
-            raise ConfigError(f"cannot read checkpoint {path}: corrupt or not a torch file ({type(e).__name__})") from e
-        if not allow_pickle:
-            raise ConfigError(f"{path} holds pickled Python objects ({', '.join(unsafe)}); pass --allow-pickle "
-                              "if you trust it") from e
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = P.read_checkpoint(path, "checkpoint", allow_pickle, pickle_hint="pass --allow-pickle if you trust it")
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ConfigError(f"{path} is not a {FORMAT} checkpoint")
     return ckpt
-
-
-def git_commit():
-    try:
-        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=40"],
-                             cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True, timeout=10)
-        return out.stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
 
 
 def plot_curve(history, path):
@@ -920,7 +872,7 @@ def plot_curve(history, path):
 # -------------------------------------------------------------------------------------------------
 def setup(argv):
     cli = parse_cli(argv)
-    device = pick_device(cli.device)
+    device = S.pick_device(cli.device)
     ckpt = None
     if cli.resume:
         if not cli.run_name:
@@ -1033,7 +985,7 @@ def train(args, cfg, device, ckpt):
 
     def save_policy(path, dr, ns, final):
         P.save_policy(path, learner.actor, dict(
-            command=" ".join(sys.argv), git_commit=git_commit(), stage="marl-pretrain", run=args.run_name,
+            command=" ".join(sys.argv), git_commit=S.git_commit(), stage="marl-pretrain", run=args.run_name,
             preset=args.preset, episodes=state["episode"], grid=[cfg.ny, cfg.nx], patches=[cfg.ny // 4, cfg.nx // 4],
             measured_dr=dr, measured_net_saving=ns, measured_on="one noise-free training-length episode",
             final=final, dpdx0=dpdx0, env_actuations=state["env_actuations"], updates=state["updates"],
@@ -1116,7 +1068,7 @@ def train(args, cfg, device, ckpt):
         actuations_per_s=tot("wall_s") and B * E * len(tr) / tot("wall_s"),
         env_only_steps_per_s=tot("env_s") and B * E * args.steps_per_actuation * len(tr) / tot("env_s"),
         ms_per_update=1e3 * tot("update_s") / max(1, state["updates"]), args=asdict(args))
-    write_json(os.path.join(run_dir, "summary.json"), summary)
+    S.write_json(os.path.join(run_dir, "summary.json"), summary)
     speed = (f"{summary['env_steps_per_s']:.0f} env-steps/s = {summary['actuations_per_s']:.1f} env-actuations/s "
              f"overall ({summary['env_only_steps_per_s']:.0f} env-steps/s in the solver + policy alone), "
              f"{summary['ms_per_update']:.1f} ms per update")
@@ -1128,22 +1080,6 @@ def train(args, cfg, device, ckpt):
         print(f"done: eval DR {ev['dr']:.4f}, net saving {ev['net_saving']:.4f}; {speed}; policy in "
               f"{run_dir}/policy.pt")
     return 0
-
-
-def write_json(path, obj):
-    """Strict JSON (NaN and inf become null), written atomically."""
-    def clean(x):
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [clean(v) for v in x]
-        return x
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(clean(obj), f, indent=2, allow_nan=False)
-    os.replace(tmp, path)
 
 
 def main(argv=None):

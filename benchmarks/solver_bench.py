@@ -312,12 +312,8 @@ def main():
         print(json.dumps(r), flush=True)
     if a.row_only:                                     # the parent collects the JSON line
         return
-    os.makedirs(a.out, exist_ok=True)
-    tmp = os.path.join(a.out, "bench.json.tmp")
-    with open(tmp, "w") as fh:                         # temp file, then rename: never half a file
-        json.dump(dict(device=torch.cuda.get_device_name(), torch=torch.__version__,
-                       copy_bandwidth=bw, rows=rows), fh, indent=1)
-    os.replace(tmp, os.path.join(a.out, "bench.json"))
+    S.write_json(os.path.join(a.out, "bench.json"), dict(device=torch.cuda.get_device_name(), torch=torch.__version__,
+                                                          copy_bandwidth=bw, rows=rows), indent=1)
     print("\n| preset | dtype | B | variant | ms/step | ns/pt/step | peak B/pt | resident B/pt | floor ms | ok |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:

@@ -1,6 +1,6 @@
-"""Bad command lines and bad inputs of solver.py, refine_es.py and evaluate.py, each run as a
-subprocess in a folder of its own: exactly one line on stderr, starting with 'error:', exit status
-2, and nothing written (no new file or folder). Every case fails before any simulation, so the
+"""Bad command lines and bad inputs of solver.py, refine_es.py, pretrain_marl.py and evaluate.py,
+each run as a subprocess in a folder of its own: exactly one line on stderr, starting with
+'error:', exit status 2, and nothing written (no new file or folder). Every case fails before any simulation, so the
 table runs in about the time of the scripts' imports (a few cases at a time)."""
 import argparse
 import os
@@ -107,6 +107,12 @@ CASES = [
     ("es-resume-corrupt", "refine_es.py", ["--resume"], _garbage(f"{ES}/es_state.pt"), "corrupt"),
     ("es-resume-pickled", "refine_es.py", ["--resume"],
      _torch_file(f"{ES}/es_state.pt", {"args": argparse.Namespace(a=1)}), "pass --allow-pickle"),
+    ("marl-device", "pretrain_marl.py", ["--device", "foo"], None, "--device"),
+    ("marl-det-index", "pretrain_marl.py", ["--preset", "demo", "--det-index", "48"], None,
+     "--det-index 48 does not fit nz = 48"),
+    ("marl-det-index-text", "pretrain_marl.py", ["--det-index", "x"], None, "not an integer"),
+    ("marl-gamma", "pretrain_marl.py", ["--preset", "demo", "--gamma", "1.5"], None, "gamma"),
+    ("marl-resume-nothing", "pretrain_marl.py", ["--resume", "--run-name", "m"], None, "no checkpoint to resume"),
     ("eval-device", "evaluate.py", EVAL + ["--device", "foo"], None, "--device"),
     ("eval-dtype", "evaluate.py", EVAL + ["--dtype", "float16"], None, "invalid choice: 'float16'"),
     ("eval-preset", "evaluate.py", EVAL + ["--preset", "huge"], None, "invalid choice"),

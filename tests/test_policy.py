@@ -359,3 +359,15 @@ def test_penalties_and_metrics_are_the_formulas_of_both_stages():
                        + lam[2] * t["mean"] + lam[3] * t["energy"])
     assert policy.drag_reduction(-0.75, -1.0) == 0.25
     assert policy.net_saving(policy.expenditure(0.7, 0.1, 1.0), 1.0) == (1.0 - (0.7 + 0.1 / 1.0)) / 1.0
+
+
+def test_zero_mean_projection_exact_and_differentiable():
+    a = torch.randn(3, 4, 5, dtype=torch.float64, requires_grad=True)
+    out = policy.zero_mean(a)
+    assert out.mean((-2, -1)).abs().max() < 1e-15
+    assert torch.autograd.gradcheck(policy.zero_mean, (a,))
+    # Jacobian of one flow's map is I - 11^T / n, and flows do not mix
+    J = torch.autograd.functional.jacobian(policy.zero_mean, a).reshape(60, 60)
+    n = 20
+    blk = torch.eye(n, dtype=torch.float64) - 1.0 / n
+    torch.testing.assert_close(J, torch.block_diag(blk, blk, blk), rtol=0, atol=1e-15)

@@ -1,4 +1,4 @@
-"""Tests for pretrain_marl.py: the zero-mean projection, the sequence windows and buffer, the
+"""Tests for pretrain_marl.py: the sequence windows and buffer, the
 recurrent unroll against the deployed controller, the critic and actor updates, resume equal to
 an uninterrupted run, and one-line errors. CPU, tiny grids, well under a minute."""
 import argparse
@@ -35,19 +35,6 @@ def fake_episode(E=7, B=3, K=2, L=3, grid=(16, 16), seed=0, dtype=torch.float32)
         rec.record(t, 0.5 * rnd(B, py * px, 64), (rnd(B, py, px)).clamp(-1, 1), rnd(B), 0.1 * rnd(B, 2, *grid))
     wins = rec.ready(E)
     return rec, {k: torch.cat([w[k] for w in wins]) for k in wins[0]}
-
-
-# --- the zero-mean projection ----------------------------------------------------------------------
-def test_zero_mean_projection_exact_and_differentiable():
-    a = torch.randn(3, 4, 5, dtype=torch.float64, requires_grad=True)
-    out = pm.zero_mean(a)
-    assert out.mean((-2, -1)).abs().max() < 1e-15
-    assert torch.autograd.gradcheck(pm.zero_mean, (a,))
-    # Jacobian of one flow's map is I - 11^T / n, and flows do not mix
-    J = torch.autograd.functional.jacobian(pm.zero_mean, a).reshape(60, 60)
-    n = 20
-    blk = torch.eye(n, dtype=torch.float64) - 1.0 / n
-    torch.testing.assert_close(J, torch.block_diag(blk, blk, blk), rtol=0, atol=1e-15)
 
 
 # --- windows and the buffer ------------------------------------------------------------------------
@@ -290,6 +277,9 @@ def test_compact_bank_round_trip(tmp_path):
     (["--resume", "--run-name", "nothere"], "no checkpoint to resume"),
     (["--preset", "paper"], "pre-training runs on"),
     (["--critic-channels", "6,8"], "multiples of 4"),
+    (["--preset", "demo", "--det-index", "48"], "--det-index 48 does not fit nz = 48"),
+    (["--preset", "demo", "--det-index", "5", "--solver", "nx=16,ny=16,nz=24,det_index=6"], "disagree"),
+    (["--preset", "demo", "--solver", "nx=16,ny=16,nz=8"], "--det-index 10 (the demo preset's) does not fit nz = 8"),
 ])
 def test_bad_arguments_fail_with_one_line(tmp_path, capsys, argv, message):
     code = pm.main(["--runs-dir", str(tmp_path), "--device", "cpu", *argv])
@@ -306,6 +296,6 @@ def test_bad_argument_exit_status_from_the_command_line(tmp_path):
 def test_pickled_checkpoint_is_refused(tmp_path):
     path = tmp_path / "checkpoint.pt"
     torch.save({"format": pm.FORMAT, "evil": argparse.Namespace(x=1)}, path)
-    with pytest.raises(pm.ConfigError, match="--allow-pickle"):
+    with pytest.raises(P.CheckpointError, match="pass --allow-pickle if you trust it"):
         pm.load_checkpoint(str(path))
     assert pm.load_checkpoint(str(path), allow_pickle=True)["format"] == pm.FORMAT
