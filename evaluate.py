@@ -224,10 +224,6 @@ class EvalError(Exception):
     """Bad input or a failed reference case: reported as one line, exit status 2."""
 
 
-def _one_line(e) -> str:
-    return "; ".join(s.strip() for s in str(e).splitlines() if s.strip())
-
-
 # ----------------------------------------------------------------------------- statistics
 def block_se(x, dt: float, min_block_time: float) -> dict:
     """Standard error of the mean of a correlated series x (sample spacing dt) by block averaging.
@@ -508,7 +504,7 @@ def select_cases(cfg: Config) -> list[Case]:
         try:
             net, _ = P.load_policy(path, pickle_hint=None)
         except P.CheckpointError as e:
-            raise EvalError(f"case {name}: {_one_line(e)}") from None
+            raise EvalError(f"case {name}: {S.one_line(e)}") from None
         out.append(Case(name, LABELS.get(name, name), "policy", cfg.window_learnt, path, _sha256(path), net))
     return out
 
@@ -769,10 +765,7 @@ def main(argv=None) -> int:
         cfg.run_name = f"eval__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
     made = S.new_dirs(os.path.join(cfg.runs_dir, cfg.run_name)) if cfg.run_name else []
     try:
-        return run(cfg)
-    except (EvalError, S.SolverError, P.CheckpointError) as e:
-        print(f"error: {_one_line(e)}", file=sys.stderr)
-        return 2
+        return S.report_errors(lambda: run(cfg), EvalError, P.CheckpointError)
     finally:
         S.discard_new_dirs(made)  # a run that failed before writing leaves no empty folder
 
@@ -797,7 +790,7 @@ def run(cfg: Config) -> int:
         try:
             saved = Config(**saved_config(ckpt["config"]))
         except TypeError as e:
-            raise EvalError(f"{cpath}: settings this evaluate.py does not know ({_one_line(e)})") from None
+            raise EvalError(f"{cpath}: settings this evaluate.py does not know ({S.one_line(e)})") from None
         cfg = dataclasses.replace(saved, **{k: getattr(cfg, k) for k in RESUME_OVERRIDES})
     check_settings(cfg)
     out_dir = os.path.join(cfg.runs_dir, cfg.run_name)

@@ -680,9 +680,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    import sys
-    try:
-        sys.exit(main())
-    except S.SolverError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    raise SystemExit(S.report_errors(main))

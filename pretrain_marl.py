@@ -1085,11 +1085,7 @@ def train(args, cfg, device, ckpt):
 def main(argv=None):
     global T_START
     T_START = time.perf_counter()   # --time-budget counts the whole invocation: set-up and compilation too
-    try:
-        return train(*setup(argv))
-    except (ConfigError, S.SolverError, P.CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return S.report_errors(lambda: train(*setup(argv)), ConfigError, P.CheckpointError)
 
 
 if __name__ == "__main__":

@@ -379,10 +379,7 @@ def next_command(a: Args, preset: str, cfg, init_path: str, out: str) -> str:
 def main(argv=None):
     a = parse_args(argv)
     try:
-        return run(a, argv)
-    except (ESError, S.SolverError, P.CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return S.report_errors(lambda: run(a, argv), ESError, P.CheckpointError)
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

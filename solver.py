@@ -1814,6 +1814,26 @@ def grid_config(preset: str, nx: int = 0, ny: int = 0, nz: int = 0, det_index: i
     return cfg
 
 
+def one_line(e) -> str:
+    """An exception's message on one line (its lines joined by '; ')."""
+    return "; ".join(t.strip() for t in str(e).splitlines() if t.strip()) or type(e).__name__
+
+
+def report_errors(run, *errors, interrupted: str | None = None) -> int:
+    """run() -> exit status, with a SolverError or one of `errors` reported as one stderr line,
+    'error: ...', and status 2; Ctrl-C prints `interrupted` (when given) and gives 130."""
+    try:
+        return run()
+    except (SolverError, *errors) as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        if interrupted is None:
+            raise
+        print(interrupted, file=sys.stderr)
+        return 130
+
+
 def git_commit() -> str | None:
     """The project's commit (40 hex digits, '-dirty' when the tree differs from it), or None."""
     try:
@@ -2144,11 +2164,5 @@ def _run(a: RunArgs) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except SolverError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        print("interrupted: the last restart file in the run folder continues with --resume", file=sys.stderr)
-        sys.exit(130)
+    sys.exit(report_errors(main, interrupted="interrupted: the last restart file in the run folder continues with "
+                                             "--resume"))
