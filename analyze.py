@@ -143,7 +143,10 @@ class Config:
 
 
 def parse_args(argv=None) -> Config:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    # (solver.parse_config builds the other stages' command lines; this script runs without torch)
+    launch = __doc__[__doc__.index("Launch:"):__doc__.index("Needs numpy")].strip()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=launch.replace("Launch:", "launch:"),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in fields(Config):
         flag = "--" + f.name.replace("_", "-")
         help_ = f.metadata["help"]

@@ -7,15 +7,20 @@ closed-loop flow episode from the same turbulent initial state: 8 actuations of
 settling, then 70 scored actuations (29.75 time units) of 50 solver steps each.
 
 Launch:
-    python refine_es.py                                   # CPU demo (< 10 min on 2 cores), runs/es_demo_dr_seed0
-    python refine_es.py --preset paper --warm-start policies/gru_marl_mfu.pt    # the paper's set-up, one GPU
-    python refine_es.py --preset paper --objective net_saving --run-name unreg  # Appendix A
-    torchrun --nproc_per_node 4 refine_es.py --preset paper                    # 4 GPUs
+    python refine_es.py                                   # CPU demo (about a minute on 2 cores): runs/es_demo_dr_seed0
+    python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt        # the paper's set-up, one GPU
+    python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt --objective net_saving \\
+        --run-name unreg                                                         # Appendix A
+    torchrun --nproc_per_node 4 refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt   # 4 GPUs
     torchrun --nnodes 2 --nproc_per_node 8 --rdzv_backend c10d --rdzv_endpoint HOST:29500 \\
-        refine_es.py --preset paper                                           # 2 nodes
-    python refine_es.py --preset paper --resume           # continue runs/NAME after a kill
-    python refine_es.py --preset paper --overwrite        # start runs/NAME afresh (else it is refused)
+        refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt          # 2 nodes
+    python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt --resume      # continue after a kill
+    python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt --overwrite   # start afresh
     python refine_es.py --help                            # every flag
+The warm start is pretrain_marl.py's policy (runs/mfu_marl/policy.pt after README step 2); without
+--warm-start it is policies/gru_marl_mfu.pt, which the CPU demo replaces by a seeded random
+policy when it is absent. A run folder holding a previous run is refused unless --resume or
+--overwrite is given.
 
 On one GPU the candidates run side by side in the solver's batch dimension (chunks of
 --chunk), with one population-batched policy forward per actuation. Under torchrun each

@@ -6,8 +6,8 @@
 set -euo pipefail
 python pretrain_marl.py --preset demo --episodes 4 --episode-actuations 12 --steps-per-actuation 50 \
   --run-name demo_pretrain
-python refine_es.py --preset demo --warm_start runs/demo_pretrain/policy.pt --pairs 2 --generations 3 \
-  --settle 2 --score 6 --sigma 0.05 --name demo_es
-python evaluate.py --domain demo --init data/demo_field.h5 --gru-marl runs/demo_pretrain/policy.pt \
-  --es runs/demo_es/policy_deployed.pt --window-learnt 20 --window-baseline 20 --out runs/demo_eval --no-progress
+python refine_es.py --preset demo --warm-start runs/demo_pretrain/policy.pt --pairs 2 --generations 3 \
+  --settle 2 --score 6 --sigma 0.05 --run-name demo_es
+python evaluate.py --preset demo --init data/demo_field.h5 --gru-marl runs/demo_pretrain/policy.pt \
+  --es runs/demo_es/policy_deployed.pt --window-learnt 20 --window-baseline 20 --run-name demo_eval --no-progress
 python analyze.py runs/demo_eval
