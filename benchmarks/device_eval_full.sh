@@ -16,10 +16,10 @@ if [ ! -f "$GM" ] || [ ! -f "$ES" ]; then
   [ -f runs/random_policy.pt ] || python -c "import policy as P; P.save_policy('runs/random_policy.pt', P.PolicyNet(), {'note': 'random init, timing only'})"
   GM=runs/random_policy.pt; ES=runs/random_policy.pt
 fi
-D=${RUN:-runs/eval_full}
-if [ -f $D/checkpoint.pt ]; then ARGS="--resume --out $D"; else
-  ARGS="--domain ${DOMAIN:-paper} --init ${INIT:-runs/fields/paper_field.h5} --spinup 0 --gru-marl $GM --es $ES --out $D ${EXTRA:-}"; fi
+NAME=${RUN:-eval_full}; D=runs/$NAME
+if [ -f $D/checkpoint.pt ]; then ARGS="--resume --run-name $NAME"; else
+  ARGS="--preset ${PRESET:-paper} --init ${INIT:-runs/fields/paper_field.h5} --spinup-time 0 --gru-marl $GM --es $ES --run-name $NAME ${EXTRA:-}"; fi
 T0=$(date +%s)
-timeout -s TERM ${STOP:-540} python evaluate.py $ARGS --checkpoint-every 50 --no-progress >> $R/eval_full.log 2>&1
+timeout -s TERM ${STOP:-540} python evaluate.py $ARGS --save-every 50 --no-progress >> $R/eval_full.log 2>&1
 echo "eval rc=$? after $(( $(date +%s) - T0 )) s"
 tail -3 $R/eval_full.log; cp $D/summary.json $D/tab_dr.md $R/ 2>/dev/null

@@ -46,25 +46,25 @@ if [ "${ES:-1}" = 1 ] || [ "${EVAL:-0}" = 1 ] || [ "${PAPEROPP:-0}" = 1 ]; then
   cp runs/paper_tile/field.h5 runs/fields/paper_field.h5
 fi
 if [ "${ES:-1}" = 1 ]; then
-  timeout ${ES_S:-200} python refine_es.py --preset paper --generations 1 --settle 1 --score 4 --name es_timing \
-    --warm_start runs/random_policy.pt --init runs/fields/paper_field.h5 --overwrite > $R/es_timing.log 2>&1; el "es rc=$?"
+  timeout ${ES_S:-200} python refine_es.py --preset paper --generations 1 --settle 1 --score 4 --run-name es_timing \
+    --warm-start runs/random_policy.pt --init runs/fields/paper_field.h5 --overwrite > $R/es_timing.log 2>&1; el "es rc=$?"
   cp runs/es_timing/es_summary.json $R/ 2>/dev/null
 fi
 if [ "${EVAL:-0}" = 1 ]; then
-  timeout ${EVAL_S:-200} python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 --settle 0.425 \
+  timeout ${EVAL_S:-200} python evaluate.py --preset paper --init runs/fields/paper_field.h5 --spinup-time 0 --settle 0.425 \
     --window-learnt 8.5 --window-baseline 4.25 --block-min 1 --no-progress \
-    --gru-marl runs/random_policy.pt --es runs/random_policy.pt --out runs/eval_timing --overwrite > $R/eval_timing.log 2>&1; el "eval rc=$?"
+    --gru-marl runs/random_policy.pt --es runs/random_policy.pt --run-name eval_timing --overwrite > $R/eval_timing.log 2>&1; el "eval rc=$?"
 fi
 if [ "${PAPEROPP:-0}" = 1 ]; then
-  timeout ${PAPEROPP_S:-300} python evaluate.py --domain paper --init runs/fields/paper_field.h5 --spinup 0 \
-    --cases noctrl,opposition --no-progress --out runs/eval_opp --overwrite > $R/eval_opp.log 2>&1; el "paper opposition rc=$?"
+  timeout ${PAPEROPP_S:-300} python evaluate.py --preset paper --init runs/fields/paper_field.h5 --spinup-time 0 \
+    --cases noctrl,opposition --no-progress --run-name eval_opp --overwrite > $R/eval_opp.log 2>&1; el "paper opposition rc=$?"
   cp runs/eval_opp/summary.json $R/opp_summary.json 2>/dev/null
 fi
 if [ "${OPP:-0}" = 1 ]; then
   for E in 0 1; do
-    timeout ${OPP_S:-150} python evaluate.py --domain mfu --init runs/fields/mfu_field.h5 --init-member 1 --spinup 0 \
+    timeout ${OPP_S:-150} python evaluate.py --preset mfu --init runs/fields/mfu_field.h5 --init-member 1 --spinup-time 0 \
       --cases noctrl,opposition --opposition-every $E --window-baseline ${WOPP:-40} --block-min 5 --no-progress \
-      --out runs/opp_every$E --overwrite > $R/opp_every$E.log 2>&1; el "opposition every=$E rc=$?"
+      --run-name opp_every$E --overwrite > $R/opp_every$E.log 2>&1; el "opposition every=$E rc=$?"
     cp runs/opp_every$E/summary.json $R/opp_every${E}_summary.json 2>/dev/null
   done
 fi
