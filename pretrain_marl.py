@@ -884,6 +884,7 @@ def setup(argv):
             raise ConfigError(f"checkpoint settings do not fit this version of pretrain_marl.py ({e})") from None
         args.resume, args.device, args.threads, args.runs_dir = True, cli.device, cli.threads, cli.runs_dir
         args.time_budget = cli.time_budget
+        args.run_name = cli.run_name   # a run folder copied under another name writes where it now is
         if cli.episodes is not None:
             if cli.episodes < ckpt["state"]["episode"]:
                 raise ConfigError(f"--episodes {cli.episodes} < {ckpt['state']['episode']} already done")

@@ -4,7 +4,7 @@
 #   bash benchmarks/make_mfu_bank.sh        # ~2-3 min on one H100; OUT=DIR also copies the bank there
 set -euo pipefail
 export PYTHONUNBUFFERED=1
-python solver.py --preset mfu --batch 8 --time 300 --save_every 300 --seed 0 --out runs/mfu_bank8 --overwrite \
+python solver.py --preset mfu --batch 8 --time 300 --save-every 300 --seed 0 --run-name mfu_bank8 --overwrite \
   2>&1 | tr '\r' '\n' | grep -v -E "it/s|s/it" | tail -8
 python - <<'PY'
 import json, torch, solver as S, pretrain_marl as pm

@@ -113,6 +113,8 @@ CASES = [
     ("marl-det-index-text", "pretrain_marl.py", ["--det-index", "x"], None, "not an integer"),
     ("marl-gamma", "pretrain_marl.py", ["--preset", "demo", "--gamma", "1.5"], None, "gamma"),
     ("marl-resume-nothing", "pretrain_marl.py", ["--resume", "--run-name", "m"], None, "no checkpoint to resume"),
+    ("marl-time-budget", "pretrain_marl.py", ["--preset", "demo", "--time-budget", "-1"], None, "--time-budget"),
+    ("marl-reward-at", "pretrain_marl.py", ["--preset", "demo", "--reward-at", "start"], None, "--reward-at"),
     ("eval-device", "evaluate.py", EVAL + ["--device", "foo"], None, "--device"),
     ("eval-dtype", "evaluate.py", EVAL + ["--dtype", "float16"], None, "invalid choice: 'float16'"),
     ("eval-preset", "evaluate.py", EVAL + ["--preset", "huge"], None, "invalid choice"),

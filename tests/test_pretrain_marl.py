@@ -299,3 +299,17 @@ def test_pickled_checkpoint_is_refused(tmp_path):
     with pytest.raises(P.CheckpointError, match="pass --allow-pickle if you trust it"):
         pm.load_checkpoint(str(path))
     assert pm.load_checkpoint(str(path), allow_pickle=True)["format"] == pm.FORMAT
+
+
+def test_resume_of_a_copied_run_folder_writes_there(tmp_path):
+    """A checkpoint brought to a fresh machine under another run name continues in that folder."""
+    import shutil
+    a = run(tmp_path, "--run-name", "orig", "--episodes", "2", "--time-budget", "0.001", *COMMON)
+    assert a.returncode == 0, a.stderr[-2000:]
+    (tmp_path / "copy").mkdir()
+    shutil.copy(tmp_path / "orig" / "checkpoint.pt", tmp_path / "copy" / "checkpoint.pt")
+    before = (tmp_path / "orig" / "log.jsonl").read_text()
+    r = resume(tmp_path, "copy")
+    assert r.returncode == 0 and "refilled from here" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    assert (tmp_path / "orig" / "log.jsonl").read_text() == before
+    assert json.loads((tmp_path / "copy" / "summary.json").read_text())["episodes"] == 2
