@@ -47,8 +47,8 @@ import torch
 from torch._higher_order_ops.associative_scan import associative_scan
 
 # cuBLAS workspaces of 8 x 16 KiB instead of PyTorch's 32 MiB (Hopper) per handle: 5 B/pt less on
-# the paper grid at B = 1 in fp32, at the same speed there and on the mfu batch (H100, sessions 9
-# and 10). The variable is process-wide and read at the first GEMM on the GPU, so it is only a
+# the paper grid at B = 1 in fp32, at the same speed there and on the mfu batch (H100). The
+# variable is process-wide and read at the first GEMM on the GPU, so it is only a
 # default here: a value the user set wins, and a process that ran a CUDA GEMM before importing
 # this module keeps its workspaces. (":16:8" is also one of cuBLAS's deterministic settings.)
 os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":16:8")
@@ -631,9 +631,8 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
     ruo, rvo, rwo: the previous substep's right-hand sides (not read in the first substep,
     rho = 0). in_place: overwrite them with this substep's (one set of RHS buffers lives
-    instead of an old and a new set, 12 B/pt in float32; on the H100 in session 2 inductor
-    spent an extra 78 us kernel a substep on it; in session 9 it measured faster on the paper
-    grid, where it is on by default: RHS_IN_PLACE).
+    instead of an old and a new set, 12 B/pt in float32; on the H100 it measured faster on the
+    paper grid, where it is on by default, and slower on the mfu batch: RHS_IN_PLACE).
     Returns (us, vs, ws, float64 plane sums of u* before the z-solve or None when plane_sum is
     False (the caller then sums u* in a pass of its own), the new RHS or None when in place)."""
     ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
@@ -827,8 +826,8 @@ class Poisson:
             # f is not needed again: with overwrite it is the caller's temporary, and Python >= 3.11
             # hands a call its argument's only reference, so it is freed here. Then two
             # field-sized buffers are live at once (g and its spectrum, then g and phi), not three.
-            # (The H100's resident figure did not change with it, session 8: the step's peak
-            # lies elsewhere.)
+            # (It did not change the H100's resident figure: the step's peak lies
+            # elsewhere.)
             del f
             gh = torch.fft.rfft2(g)
             if self.on_the_fly:
@@ -864,33 +863,34 @@ SWEEP_OPTIONS: dict = {}        # extra options for the compiled Thomas sweeps o
 # solve inside the predictor, so they always sum there.
 FUSED_PLANE_SUM: bool = True
 # A flow of at least this many grid points fills the H100 on its own (the paper grid, 6.6 M): the
-# step's auto choices below differ for such flows on CUDA (session 9 measurements)
+# step's auto choices below differ for such flows on CUDA (H100 measurements, BENCHMARKS.md)
 BIG_FLOW_POINTS: int = 2 ** 22
 # the new right-hand sides written over the previous ones (rk_predictor's in_place): fewer live
-# bytes. None = auto: on for big flows on CUDA (H100, session 9, with INV_ON_THE_FLY: paper fp32 B=1
+# bytes. None = auto: on for big flows on CUDA (H100, with INV_ON_THE_FLY: paper fp32 B=1
 # 1.851 ms/step and 60.2 B/pt against 1.865 and 62.4 off; fp64 3.304 against 3.419), off elsewhere
-# (mfu fp32 B=128 with both: 18.049 against 15.550 ms/step; session 10: RHS_IN_PLACE alone 16.210
-# against 15.556, INV_ON_THE_FLY alone 15.499, within noise of the default, so left as it is)
+# (mfu fp32 B=128 with both: 18.049 against 15.550 ms/step; RHS_IN_PLACE alone 16.210 against
+# 15.556, INV_ON_THE_FLY alone 15.499, within noise of the default, so left as it is)
 RHS_IN_PLACE: bool | None = None
 # the dense CN GEMMs write u* into the state's u, v, w (dead until the correction rewrites them)
 # instead of new buffers: 3 fields fewer live through the Poisson phase (untimed on the GPU)
 CN_IN_STATE: bool = True
 # the compiled Thomas sweeps (CN and Poisson) as one kernel (1) or as forward + back-substitution
-# kernels (2: no register pressure, twice the traffic; the 'sweep2' bench variants; untimed)
+# kernels (2: no register pressure, twice the traffic; the 'sweep2' bench variants: H100, paper
+# fp32 B=1, 1.968 ms/step against 1.856 for one kernel)
 SWEEP_PASSES: int = 1
 # the eig Poisson's 1/(lam_k + lxy) computed in its (compiled) division kernel instead of read from
 # a stored spectrum-sized array: 2 B/pt less in float32. None = auto: as RHS_IN_PLACE (timed together
-# on the paper grid in session 9; alone on the mfu in session 10, see RHS_IN_PLACE)
+# with it on the paper grid, alone on the mfu: see RHS_IN_PLACE)
 INV_ON_THE_FLY: bool | None = None
 # the state's u, v, w, p (and the in-place RHS) as views of one allocation (Channel.__init__):
 # 6 MiB less padding on the paper grid at B = 1 (fp32), by the caching allocator's rounding.
-# None = auto: on for big flows on CUDA (H100, session 10: paper fp32 B=1 1.939 ms/step and 59.2
+# None = auto: on for big flows on CUDA (H100: paper fp32 B=1 1.939 ms/step and 59.2
 # B/pt against 1.935 and 60.2 off, one call), off elsewhere (small fields are not padded so)
 FIELD_ARENA: bool | None = None
-# zmatmul with B > 1 flows as B GEMMs of one flow each instead of one batched GEMM: session 8's
-# candidate for the vectorised batch's per-flow loss on the paper grid (the 'sweep+loop' bench
-# variant; untimed). Since session 9 big flows are stepped one at a time (flow_chunk), which
-# removed that loss; this stays for batched small flows, untimed
+# zmatmul with B > 1 flows as B GEMMs of one flow each instead of one batched GEMM: a candidate
+# for the per-flow loss of a paper-grid batch stepped whole (the 'sweep+loop' bench variant;
+# untimed). Big flows are stepped one at a time (flow_chunk), which avoids that loss; this stays
+# for batched small flows, untimed
 ZMATMUL_PER_FLOW: bool = False
 
 
@@ -911,9 +911,11 @@ def sweep_options(cfg) -> dict:
     spill threshold is lifted. Inductor scores a launch configuration that spills more than 16
     registers as infinitely slow. When both of its candidates spill, as a one-pass sweep over
     Nz planes can, it keeps the first one, untimed: 512 elements on 2 warps, 8 columns a thread
-    (torch 2.13's autotune_to_one_config). That is the likely reason why session 6 measured the
-    CN sweep at 95 us a field, as slow as session 4's untuned launch, where session 4's tuned
-    256-element block ran at 20 us. Not yet confirmed on the GPU. SWEEP_OPTIONS override."""
+    (torch 2.13's autotune_to_one_config). Without the lifted threshold the CN sweep measured
+    95 us a field on the H100, as slow as an untuned launch, where a tuned 256-element block ran
+    at 20 us; with it (and tri_sweep's precomputed cp) the float32 CN sweep runs the paper grid
+    at 1.856 ms/step against 2.118 for the dense GEMM (H100, B = 1). Which of the two made the
+    difference is not measured. SWEEP_OPTIONS override."""
     return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, "triton.spill_threshold": 1 << 16,
             **SWEEP_OPTIONS}
 
@@ -940,10 +942,10 @@ class Channel:
         self.device, self.dtype = torch.device(device), dtype
         big = big_flow(cfg, self.device)
         by_size = lambda switch: big if switch is None else switch   # a module switch's None: decided by size
-        # auto: a big flow one at a time (H100, session 9, paper fp32 B = 24: 43.355 ms/step in
-        # slabs of 1 flow, 1.806 a flow, against 1.865 at B = 1 and session 8's vectorised 1.902;
-        # slabs of 2: 43.052, but 1.5 B/pt more and kernels of their own to compile; slabs of 4:
-        # 158.5, unexplained). Smaller flows: the whole batch (mfu B = 128: 0.121 ms a flow)
+        # auto: a big flow one at a time (H100, paper fp32 B = 24: 43.355 ms/step in slabs of
+        # 1 flow, 1.806 a flow, against 1.865 at B = 1; the whole batch at once: 1.902 a flow on
+        # another H100; slabs of 2: 43.052, but 1.5 B/pt more and kernels of their own to compile;
+        # slabs of 4: 158.5, unexplained). Smaller flows: the whole batch (mfu B = 128: 0.121 ms a flow)
         self.chunk = min(batch, cfg.flow_chunk) if cfg.flow_chunk > 0 else (1 if big else batch)
         self.grid = g = Grid(cfg)
         on_cuda = self.device.type == "cuda"
@@ -967,8 +969,8 @@ class Channel:
         # 'auto': what measured fastest. CN: the band for compiled CPU runs, the compiled sweep for
         # compiled float32 CUDA runs, the dense GEMM elsewhere (below). Poisson: the compiled
         # Thomas sweep on the CPU (2 threads, mfu, band CN, interleaved runs: 31-33 vs 33-38
-        # ms/step fp64, equal in fp32), the eigen basis elsewhere (H100, session 6: the sweep
-        # then cost 1.17 ms/step more)
+        # ms/step fp64, equal in fp32), the eigen basis elsewhere (H100, paper fp32 B = 1 with
+        # the CN sweep: the Poisson sweep cost 1.17 ms/step more)
         compiled_cuda = self.use_compile and on_cuda
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
             ("sweep" if self.use_compile and not on_cuda else "eig")
@@ -980,9 +982,9 @@ class Channel:
         cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
         Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
         # the band measured faster on the compiled CPU (23 vs 59 ms/step fp32 mfu) but is L2-bound
-        # on the H100 (2b+1 shifted plane loads). On the H100 (session 8, paper grid, B = 1), the
-        # compiled Thomas sweep in float32: 1.856-1.858 ms/step against 2.118 for the dense GEMM;
-        # in float64 the dense GEMM: 3.386 (session 6) against 4.769 for the sweep
+        # on the H100 (2b+1 shifted plane loads). On the H100 (paper grid, B = 1), the compiled
+        # Thomas sweep in float32: 1.856-1.858 ms/step against 2.118 for the dense GEMM; in
+        # float64 the dense GEMM: 3.386 against 4.769 for the sweep (two machines)
         sweep32 = compiled_cuda and dtype == torch.float32
         auto = "sweep" if sweep32 else ("band" if self.use_compile and not compiled_cuda else "dense")
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
@@ -1148,7 +1150,7 @@ class Channel:
         # In float32, adding the (nearly uniform) forcing increment to values of one binade
         # rounds them all the same way, leaving U_b off by up to ~5e-8; the next substep
         # removes that defect. Removing it is not a pressure gradient, and would otherwise
-        # dominate dp/dx per step (the CaNS single-precision issue), so it is not counted.
+        # dominate dp/dx per step (the CaNS single-precision problem), so it is not counted.
         defect = st.ub - 1.0                             # U_b measured when this state was made
         u, v, w, p, ww = st.u, st.v, st.w, st.p, st.ww
         cans = cfg.forcing == "cans"
@@ -1289,13 +1291,14 @@ class Channel:
             with torch.cuda.graph(g):
                 self._step_impl()
             self._graph = g
-            # cuBLAS keeps a 32 MiB workspace per (handle, stream): the default stream's, the
-            # warm-up stream's and the capture's (in the graph's private pool). Session 6's
-            # memory snapshots show three 32 MiB segments (15 B/pt of the paper grid at B = 1)
-            # in every variant with GEMMs and none in the all-sweep one. Replays use only the
-            # captured workspace, which the private pool keeps; the map is cleared here (as
-            # inductor's CUDA-graph trees do) so the other two can be released, and an eager
-            # GEMM later makes one anew. (Untimed on the GPU as of session 6.)
+            # cuBLAS keeps a workspace per (handle, stream), 32 MiB at PyTorch's default size:
+            # the default stream's, the warm-up stream's and the capture's (in the graph's
+            # private pool). H100 memory snapshots at that size show three 32 MiB segments
+            # (15 B/pt of the paper grid at B = 1) in every variant with GEMMs and none in the
+            # all-sweep one. Replays use only the captured workspace, which the private pool
+            # keeps; the map is cleared here (as inductor's CUDA-graph trees do) so the other two
+            # can be released, and an eager GEMM later makes one anew. (The release has no GPU
+            # timing of its own.)
             if hasattr(torch._C, "_cuda_clearCublasWorkspaces"):
                 torch._C._cuda_clearCublasWorkspaces()
         self._graph.replay()
