@@ -595,7 +595,7 @@ def spin_up_bank(flow, args, path):
 
 
 def save_bank(path, fields, cfg, attrs=None):
-    """A compact bank: u, v, w (B0, Nz, Ny, Nx) as float16, gzip with byte shuffle (~14 MB for 8 mfu
+    """A compact bank: u, v, w (B0, Nz, Ny, Nx) as float16, gzip with byte shuffle (at most 19.7 MB for 8 mfu
     members), no pressure; load_bank projects it back to a divergence-free float64 state."""
     import h5py
 
