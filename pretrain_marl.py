@@ -595,15 +595,15 @@ def spin_up_bank(flow, args, path):
 
 
 def save_bank(path, fields, cfg, attrs=None):
-    """A compact bank: u, v, w (B0, Nz, Ny, Nx) as float16, gzip with byte shuffle (at most 19.7 MB for 8 mfu
-    members), no pressure; load_bank projects it back to a divergence-free float64 state."""
+    """A compact bank: u, v, w (B0, Nz, Ny, Nx) as float16, gzip with byte shuffle (0.79 of the raw
+    float16 bytes on the turbulent demo field: ~15.5 MB for 8 mfu members), no pressure; load_bank projects it back to a divergence-free float64 state."""
     import h5py
 
     def write(tmp):
         with h5py.File(tmp, "w") as h:
             for k in "uvw":
                 a = fields[k].detach().cpu().numpy().astype(np.float16)
-                h.create_dataset(k, data=a, compression="gzip", compression_opts=4, shuffle=True,
+                h.create_dataset(k, data=a, compression="gzip", compression_opts=9, shuffle=True,
                                  chunks=(1, *a.shape[1:]))
             h.attrs["config"] = json.dumps(dataclasses.asdict(cfg))
             h.attrs["layout"] = "compact bank: u, v, w float16 (B0, Nz, Ny, Nx) as solver.save_field; no p"

@@ -16,4 +16,8 @@ print("bank data/mfu_bank.h5 written; Re_tau of the members over the second half
 print(json.dumps({k: s[k] for k in ("sim_time", "ms_per_step", "re_tau", "u_tau", "dpdx_mean", "device_name")
                   if k in s}))
 PY
-if [ -n "${OUT:-}" ]; then cp data/mfu_bank.h5 "$OUT/"; fi
+ls -l data/mfu_bank.h5
+if [ -n "${OUT:-}" ]; then   # files over 16 MiB do not come back from a lent machine: halves then
+  if [ "$(stat -c %s data/mfu_bank.h5)" -le 16777216 ]; then cp data/mfu_bank.h5 "$OUT/"
+  else split -n 2 -d data/mfu_bank.h5 "$OUT/mfu_bank.h5.part"; echo "bank split: cat mfu_bank.h5.part0* > data/mfu_bank.h5"; fi
+fi
