@@ -18,8 +18,8 @@ if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset m
 timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} \
   > "$OUT/train.log" 2>&1; rc=$?
 tr '\r' '\n' < "$OUT/train.log" | grep -v -E "^(marl|spin-up):" | tail -30
-for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt; do
-  cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
+for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt; do   # 8 files come back at most
+  [ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
 done
 [ -f "$OUT/mfu_bank.h5" ] || [ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null
 python - "$OUT/log.jsonl" <<'PY' 2>/dev/null
