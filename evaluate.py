@@ -107,9 +107,10 @@ class Config:
     device: str = S.option("auto", "cuda, cuda:N, cpu or auto (cuda when available)", type=S.device_name)
     dtype: str = S.option("auto", "float32, float64 or auto (float32 on CUDA, float64 on CPU); the networks run in "
                           "float32", choices=("auto", "float32", "float64"))
+    threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
     eager: bool = S.option(False, "no torch.compile / CUDA graphs (debugging; much slower on GPU)")
     resume: bool = S.option(False, "continue RUNS_DIR/NAME/checkpoint.pt with its saved settings (only --run-name, "
-                            "--runs-dir, --save-every, --stop-after, --save-fields, --progress and --device are "
+                            "--runs-dir, --save-every, --stop-after, --save-fields, --progress, --device and --threads are "
                             "taken from the command line)")
     overwrite: bool = S.option(False, "start afresh in a run folder that holds a previous run (finished or not), "
                                "removing its files")
@@ -165,7 +166,7 @@ class Config:
 
 
 RESUME_OVERRIDES = ("run_name", "runs_dir", "resume", "overwrite", "save_every", "stop_after", "save_fields",
-                    "progress", "device")
+                    "progress", "device", "threads")
 # settings of checkpoints written before the flags were renamed: old name -> new name
 OLD_NAMES = dict(domain="preset", steps_per_action="steps_per_actuation", checkpoint_every="save_every",
                  spinup="spinup_time")
@@ -793,6 +794,7 @@ def run(cfg: Config) -> int:
             raise EvalError(f"{cpath}: settings this evaluate.py does not know ({S.one_line(e)})") from None
         cfg = dataclasses.replace(saved, **{k: getattr(cfg, k) for k in RESUME_OVERRIDES})
     check_settings(cfg)
+    S.set_threads(cfg.threads)
     out_dir = os.path.join(cfg.runs_dir, cfg.run_name)
     stale = S.claim_run_folder(out_dir, RUN_OUTPUTS, cfg.resume, cfg.overwrite, "checkpoint.pt")
 

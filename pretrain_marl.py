@@ -108,7 +108,7 @@ class Args:
                              "(or --solver's det_index)", type=S.number(int, lo=1, keep=-1))
     device: str = arg("auto", "cuda, cuda:N, cpu or auto (cuda when available)", type=S.device_name)
     dtype: str = arg("float32", "flow fields and networks: float32 or float64")
-    threads: int = arg(1, "CPU torch threads (1 is fastest for these grids on a small shared box; 0 = torch default)")
+    threads: int = arg(1, S.THREADS_HELP)
     seed: int = arg(1, "seed of the networks, exploration noise, replay sampling and bank draws")
     resume: bool = arg(False, "continue runs/NAME/checkpoint.pt; its settings are kept except --episodes, "
                               "--time-budget, --device, --threads")

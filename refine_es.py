@@ -70,6 +70,7 @@ class Args:
     device: str = S.option("auto", "cuda, cuda:N, cpu or auto (cuda when available); under torchrun each rank "
                            "takes its LOCAL_RANK's GPU", type=S.device_name)
     dtype: str = S.option("float32", "solver and policy precision: float32 or float64", choices=("float32", "float64"))
+    threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
     seed: int = S.option(0, "base seed; perturbation k of generation g is drawn from seed (seed, g, k)")
     resume: bool = S.option(False, "continue from RUNS_DIR/NAME/es_state.pt (same seed and device give the same "
                             "result; an error if there is none)")
@@ -391,6 +392,7 @@ def main(argv=None):
 
 
 def run(a: Args, argv=None) -> int:
+    S.set_threads(a.threads)
     device = S.pick_device(a.device)
     preset, why = resolve_preset(a, device.type == "cuda")
     if a.preset == "auto" and preset == "demo":          # a newcomer's first run: small and quick

@@ -1803,6 +1803,19 @@ def pick_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+# --threads of every stage that runs torch on the CPU. 1 by default: on a shared 2-core machine two
+# threads were 1.6x faster than one when the machine was idle and 5x slower when another process
+# held a core (50 demo steps, README); 1 is never far from the best there.
+THREADS_HELP = ("CPU torch threads (1 is the robust choice on a small shared machine: README); 0 = torch's "
+                "default, which follows OMP_NUM_THREADS, else the core count")
+
+
+def set_threads(n: int) -> None:
+    """--threads: n > 0 sets torch's CPU threads to n; 0 keeps torch's default."""
+    if n > 0:
+        torch.set_num_threads(n)
+
+
 def grid_config(preset: str, nx: int = 0, ny: int = 0, nz: int = 0, det_index: int = -1, **overrides) -> Config:
     """The preset's Config with a command line's grid (0 keeps the preset's nx, ny, nz; -1 its
     detection plane), checked. A detection plane that does not fit the grid is a one-line error
@@ -1950,6 +1963,7 @@ class RunArgs:
     seed: int = option(0, "seed of the transition trip")
     device: str = option("auto", "cuda, cuda:N, cpu or auto (cuda when available)", type=device_name)
     dtype: str = option("float32", "float32 or float64", choices=("float32", "float64"))
+    threads: int = option(1, THREADS_HELP, type=num(int, lo=0))
     nz: int = option(0, "override the preset's wall-normal cell count (>= 4; 0 keeps it)", type=num(int, lo=4, keep=0))
     gr: float = option(-1.0, "override the preset's wall-normal stretching (>= 0, 0 = uniform; -1 keeps it)",
                        type=num(float, lo=0, keep=-1.0))
@@ -2047,6 +2061,7 @@ def main(argv=None):
 
 def _run(a: RunArgs) -> int:
     from tqdm import tqdm
+    set_threads(a.threads)
     device = pick_device(a.device)
     dtype = {"float32": torch.float32, "float64": torch.float64}[a.dtype]
     out = os.path.join(a.runs_dir, a.run_name)
