@@ -17,12 +17,15 @@ table is also printed to stdout as Markdown; all files written atomically, temp 
     figures/stresses_uu      <u'u'>+ against z+ (own u_tau), MKM overlay on the non-actuated case
     figures/stresses_uw      <u'w'>+ against z+ (own u_tau), MKM overlay on the non-actuated case
     figures/aniso            anisotropy-invariant trajectories (xi, eta) in the Lumley triangle
-    figures/policymap        mean actuation conditioned on (u', w') bins at z_d, controlled cases
+    figures/policymap        mean actuation conditioned on (u', w') bins at z_d, controlled cases,
+                             in each case's own wall units (w_w+ against u'+, w'+), as figures/quadrant
     figures/structure        instantaneous w_w at the wall, u' and w' at z_d, one row per case
-    figures/quadrant         joint PDF of (u'+, w'+) at z_d, quadrant occupation fractions in boxes
+    figures/quadrant         joint PDF of (u'+, w'+) at z_d; the boxes give the fraction of the time
+                             spent in each quadrant (of the samples, over the plane and the window)
     figures/spectra_uu       premultiplied 1-D spectra of u' at z_d against lambda_x+ and lambda_y+
     figures/spectra_ww       premultiplied 1-D spectra of w' at z_d against lambda_x+ and lambda_y+
     figures/spectra_2d       premultiplied 2-D spectra kx ky E of u' and w' in (lambda_x+, lambda_y+)
+                             (each spectrum's title gives its plane: z/H and z+)
     figures/smooth_actions   distribution of the raw per-patch decisions of the learnt controllers
     tables/tab_dr            DR, u_tau, Re_tau_eff (the paper's table)
     tables/tab_dr_extended   + DR standard error, net saving, W_w, P_p, momentum residual, actuation
@@ -78,6 +81,12 @@ they are looked up in that order. Anything not listed above is ignored.
 Conventions: the half channel runs from the wall z=0 to the symmetry plane z=H=1, U_b=1 and
 rho=1 in code units, Re_b = U_b H / nu on the HALF height. Wall units use each case's own u_tau
 unless a caption says otherwise.
+
+Every figure carries a subtitle such as 'demo grid, short run (20 t.u. windows): not the paper's
+statistics' when its inputs say so (run_note): a stats file's attr preset or es_summary.json's
+preset is 'demo', or a case was averaged over less than the paper's window (t_window below 100 t.u.
+for noctrl and opposition, 500 for the learnt cases), or the search ran fewer generations or scored
+actuations than the paper's (es_summary.json's args generations < 8 or score < 70).
 """
 from __future__ import annotations
 
@@ -464,6 +473,7 @@ class Writer:
         self.fig_dir, self.tab_dir = root / "figures", root / "tables"
         self.formats = [s.strip() for s in cfg.formats.split(",") if s.strip()]
         self.dpi = cfg.dpi
+        self.note = ""   # run_note(): a subtitle for every figure of a demo or short run
         self.written = []
 
     @staticmethod
@@ -478,6 +488,9 @@ class Writer:
                 tmp.unlink()
 
     def figure(self, fig, name):
+        if self.note:
+            title = fig.get_suptitle()
+            fig.suptitle(f"{title}\n{self.note}" if title else self.note, fontsize=7, color="0.25")
         for fmt in self.formats:
             path = self.fig_dir / f"{name}.{fmt}"
             self._atomic(path, lambda t: fig.savefig(t, format=fmt, dpi=self.dpi, bbox_inches="tight"))
@@ -585,6 +598,50 @@ class Table:
 
 def _label_cell(c: Case):
     return cell(c.label, _tex_escape(c.label), c.name)
+
+
+# ----------------------------------------------------------------------------- demo and short runs
+PAPER_WINDOW = dict(noctrl=100.0, opposition=100.0)   # time units; every other (learnt) case: 500
+PAPER_WINDOW_LEARNT = 500.0
+PAPER_SEARCH = dict(generations=8, score=70)          # refine_es.py's paper set-up
+
+
+def run_note(cases, es) -> str:
+    """The subtitle of every figure when the inputs say they are not the paper's statistics:
+    'demo grid' (a stats file's attr preset, or es_summary.json's preset, is 'demo') and/or
+    'short run' (a case's t_window below the paper's window, PAPER_WINDOW; or an ES search of
+    fewer generations or scored actuations than PAPER_SEARCH, from es_summary.json's args);
+    '' when neither."""
+    summary = es[1] if isinstance(es[1], dict) else {}
+    presets = {str(c.a("preset", "")) for c in cases.values()} | {str(summary.get("preset", ""))}
+    windows = sorted({round(float(c.a("t_window")), 1) for c in cases.values()
+                      if np.isfinite(float(c.a("t_window")))
+                      and float(c.a("t_window")) < 0.99 * PAPER_WINDOW.get(c.name, PAPER_WINDOW_LEARNT)})
+    args = summary.get("args") if isinstance(summary.get("args"), dict) else {}
+    short_search = any(isinstance(args.get(k), (int, float)) and args[k] < v for k, v in PAPER_SEARCH.items())
+    parts = ["demo grid"] if "demo" in presets else []
+    if windows:
+        span = f"{windows[0]:g}" if len(windows) == 1 else f"{windows[0]:g}-{windows[-1]:g}"
+        parts.append(f"short run ({span} t.u. windows)")
+    elif short_search:
+        parts.append("short run")
+    return f"{', '.join(parts)}: not the paper's statistics" if parts else ""
+
+
+def plane_text(cases, comp, sep=", "):
+    """Where a detection-plane quantity sits: "$u'$ at $z/H$ = 0.0750, $z^+$ = 12.9-13.7 (own
+    $u_tau$)". u' is sensed at the cell centre below the plane (attr z_det_u), w' on it (z_det);
+    z+ uses each case's own u_tau. '' when the stats files do not record the plane."""
+    key = "z_det_u" if comp == "u" else "z_det"
+    zs = [(float(c.a(key, c.a("z_det"))), c.u_tau / c.nu) for c in cases]
+    zs = [(z, s) for z, s in zs if np.isfinite(z) and np.isfinite(s)]
+    if not zs:
+        return ""
+    zh = sorted({round(z, 4) for z, _ in zs})
+    zp = [z * s for z, s in zs]
+    lo, hi = min(zp), max(zp)
+    zp_s = f"{lo:.1f}" if hi - lo < 0.05 else f"{lo:.1f}-{hi:.1f} (own $u_\\tau$)"
+    return f"${comp}'$ at $z/H$ = {'/'.join(f'{z:.4f}' for z in zh)}{sep}$z^+$ = {zp_s}"
 
 
 # ----------------------------------------------------------------------------- figures
@@ -788,15 +845,16 @@ def fig_policymap(cases, cfg, w: Writer):
     ok = [c for c in cases.values() if c.has(*keys)]
     if not ok:
         return "no policy_map group in any case"
-    vmax = max(np.nanmax(np.abs(c.data["policy_map/mean_action"])) for c in ok) or 1.0
+    # wall units of each case's own u_tau, as figures/quadrant (the stats hold code units)
+    vmax = max(np.nanmax(np.abs(c.data["policy_map/mean_action"])) / c.u_tau for c in ok) or 1.0
     n = len(ok)
     fig, axs = plt.subplots(1, n, figsize=(max(COL, 1.45 * n + 0.6), 1.9), constrained_layout=True,
                             squeeze=False)
     for ax, c in zip(axs[0], ok):
-        M = np.array(c.data["policy_map/mean_action"], float)
+        M = np.array(c.data["policy_map/mean_action"], float) / c.u_tau
         if "policy_map/count" in c.data:
             M[c.data["policy_map/count"] < cfg.min_count] = np.nan
-        ue, we = c.data["policy_map/u_edges"], c.data["policy_map/w_edges"]
+        ue, we = c.data["policy_map/u_edges"] / c.u_tau, c.data["policy_map/w_edges"] / c.u_tau
         pm = ax.pcolormesh(ue, we, M.T, cmap="RdBu_r", vmin=-vmax, vmax=vmax, shading="flat",
                            rasterized=True)
         ax.axhline(0, color="k", lw=0.4)
@@ -805,9 +863,11 @@ def fig_policymap(cases, cfg, w: Writer):
         ax.set_title(c.label, color=c.color, fontsize=8)
         ax.text(0.03, 0.04, f"$r_u$={cu:+.2f}\n$r_w$={cw:+.2f}", transform=ax.transAxes, fontsize=6,
                 bbox=dict(fc="white", ec="none", alpha=0.8, pad=1))
-        ax.set_xlabel("$u'$")
-    axs[0, 0].set_ylabel("$w'$")
-    fig.colorbar(pm, ax=list(axs[0]), label=r"$\langle w_w \mid u', w'\rangle$", shrink=0.9)
+        ax.set_xlabel("$u'^+$")
+    axs[0, 0].set_ylabel("$w'^+$")
+    fig.colorbar(pm, ax=list(axs[0]), label=r"$\langle w_w^+ \mid u'^+, w'^+\rangle$", shrink=0.9)
+    fig.suptitle("mean wall velocity conditioned on $(u', w')$ at $z_d$, in wall units of each case's own "
+                 "$u_\\tau$", fontsize=7)
     w.figure(fig, "policymap")
 
 
@@ -889,12 +949,15 @@ def fig_quadrant(cases, cfg, w: Writer):
             box = dict(boxstyle="round,pad=0.2", fc="white", ec=c.color, lw=0.6)
             for q, (x, y, ha, va) in enumerate(((0.97, 0.97, "right", "top"), (0.03, 0.97, "left", "top"),
                                                 (0.03, 0.03, "left", "bottom"), (0.97, 0.03, "right", "bottom"))):
-                ax.text(x, y, f"Q{q + 1} {occ[q]:.2f}", transform=ax.transAxes, ha=ha, va=va, fontsize=5.5, bbox=box)
+                ax.text(x, y, f"Q{q + 1}: {100 * occ[q]:.0f}% of time", transform=ax.transAxes, ha=ha, va=va,
+                        fontsize=5, bbox=box)
         ax.set_title(c.label, color=c.color, fontsize=8)
         ax.set_xlabel("$u'^+$")
         ax.set_xlim(ue[0], ue[-1])
         ax.set_ylim(we[0], we[-1])
     axs[0, 0].set_ylabel("$w'^+$")
+    fig.suptitle("joint PDF at $z_d$ (wall units of each case's own $u_\\tau$); boxes: the fraction of the "
+                 "time spent in each quadrant", fontsize=7)
     w.figure(fig, "quadrant")
 
 
@@ -918,6 +981,7 @@ def fig_spectra_1d(cases, cfg, w: Writer):
         ax.set_ylabel(rf"$k\,\phi_{{{sym}{sym}}}/u_\tau^2$")
         ax.set_ylim(bottom=0)
         ax.legend(fontsize=6)
+        fig.suptitle(plane_text(ok, sym) or f"${sym}'$ at the detection plane", fontsize=7)
         w.figure(fig, f"spectra_{comp}")
         done += 1
     if not done:
@@ -952,7 +1016,8 @@ def fig_spectra_2d(cases, cfg, w: Writer):
         ax.set_xlabel(r"$\lambda_x^+$")
         ax.set_ylabel(r"$\lambda_y^+$")
         sym = comp[0]
-        ax.set_title(rf"$k_x k_y \phi_{{{sym}{sym}}}/u_\tau^2$", fontsize=8)
+        where = plane_text(ok, sym, sep="\n") or f"${sym}'$ at the detection plane"
+        ax.set_title(rf"$k_x k_y \phi_{{{sym}{sym}}}/u_\tau^2$" + "\n" + where, fontsize=7)
     ref_label = cases[cfg.baseline_case].label if cfg.baseline_case in cases else "first case"
     fig.legend(loc="outside right upper", fontsize=6,
                title=f"levels 0.2, 0.5, 0.8\nof the {ref_label} max", title_fontsize=6)
@@ -1215,6 +1280,9 @@ def main(argv=None) -> int:
 
     # the loop: every figure and table, each skipped with a note if its inputs are absent
     w = Writer(cfg)
+    w.note = run_note(cases, es)
+    if w.note:
+        print(f"note: every figure is subtitled '{w.note}'")
     jobs = [("figure escurve", lambda: fig_escurve(cases, es, cfg, w)),
             ("figure fik", lambda: fig_fik(cases, cfg, w)),
             ("figure stresses", lambda: fig_stresses(cases, cfg, w)),

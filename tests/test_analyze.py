@@ -322,3 +322,54 @@ def test_compare_mkm_profile_csv(tmp_path):
     assert list(rows[0]) == list(compare_mkm.CSV_COLUMNS) and len(rows) == 6
     assert float(rows[4]["z_plus"]) == 10.0 and rows[4]["member"] == "1"
     assert float(rows[2]["minus_uw_plus"]) == 0.75
+
+
+def _cases(folder, **attrs):
+    """The synthetic folder's cases as analyze.py reads them, with root attrs replaced."""
+    cases = {n: an.load_stats(Path(folder) / f"stats_{n}.h5", n) for n in an.KNOWN_CASES}
+    for c in cases.values():
+        c.attrs.update(attrs)
+    return cases
+
+
+def test_run_note_labels_demo_and_short_runs(tmp_path):
+    folder = synth.build(str(tmp_path / "run"), es_log=False, unreg=False)
+    note = an.run_note(_cases(folder, preset="demo", t_window=20.0), (None, None))
+    assert note == "demo grid, short run (20 t.u. windows): not the paper's statistics"
+    paper = _cases(folder, preset="paper")
+    for c in paper.values():                                  # the paper's windows: 100 and 500 t.u.
+        c.attrs["t_window"] = 100.0 if c.name in ("noctrl", "opposition") else 499.8
+    search = dict(preset="paper", args=dict(generations=8, score=70))
+    assert an.run_note(paper, (None, search)) == ""
+    assert an.run_note(paper, (None, dict(preset="demo"))) == "demo grid: not the paper's statistics"
+    assert an.run_note(paper, (None, dict(args=dict(generations=3, score=6)))) == \
+        "short run: not the paper's statistics"
+    assert an.run_note(_cases(folder, preset="mfu"), (None, None)).startswith("short run (100 t.u. windows)")
+
+
+def test_figures_of_a_demo_run_say_so_and_spectra_name_their_plane(tmp_path):
+    folder = synth.build(str(tmp_path / "run"), es_log=False, unreg=False)
+    cases = _cases(folder, preset="demo", t_window=20.0)
+    cfg = an.parse_args([folder, "--formats", "png"])
+    w = an.Writer(cfg)
+    w.note = an.run_note(cases, (None, None))
+    titles, save = {}, w.figure
+
+    def keep(fig, name):
+        save(fig, name)
+        titles[name] = fig.get_suptitle()
+    w.figure = keep
+    for fig in (an.fig_quadrant, an.fig_policymap, an.fig_spectra_1d, an.fig_fik):
+        fig(cases, cfg, w)
+    assert set(titles) == {"quadrant", "policymap", "spectra_uu", "spectra_ww", "fik"}
+    for name, title in titles.items():
+        assert title.endswith("demo grid, short run (20 t.u. windows): not the paper's statistics"), name
+    assert "$z^+$ = " in titles["spectra_uu"] and "$z/H$ = " in titles["spectra_ww"]
+    assert "time" in titles["quadrant"] and "wall units" in titles["quadrant"] and "wall units" in titles["policymap"]
+    # and the script says it once on stdout
+    for n in an.KNOWN_CASES:
+        with h5py.File(Path(folder) / f"stats_{n}.h5", "r+") as f:
+            f.attrs["preset"], f.attrs["t_window"] = "demo", 20.0
+    r = run(folder, "--formats", "png")
+    assert r.returncode == 0, r.stderr
+    assert "note: every figure is subtitled 'demo grid, short run (20 t.u. windows)" in r.stdout
