@@ -22,7 +22,8 @@ Launch:
     # a run folder holding a previous run (finished or not) is refused; --overwrite starts it afresh
     # tiny CPU demo from the shipped turbulent demo-grid field (32x32x48)
     python evaluate.py --preset demo --device cpu --init data/demo_field.h5 --window-learnt 4.25 \
-        --window-baseline 2.125 --block-min 0.5 --run-name eval_demo     # ~2 min on 2 cores
+        --window-baseline 2.125 --block-min 0.5 --run-name eval_demo     # 48 s on 2 cores (noctrl and
+        # opposition: the learnt cases are skipped while no policies are shipped)
     # without --init a laminar trip is spun up first (--spinup-time, default 300 t.u.): the slow fallback
     python evaluate.py --help                                                    # every flag
 

@@ -7,7 +7,8 @@ closed-loop flow episode from the same turbulent initial state: 8 actuations of
 settling, then 70 scored actuations (29.75 time units) of 50 solver steps each.
 
 Launch:
-    python refine_es.py                                   # CPU demo (about a minute on 2 cores): runs/es_demo_dr_seed0
+    python refine_es.py                                   # CPU demo (2 min on 2 cores; 70 s with --threads 2 on an
+                                                          # idle machine): runs/es_demo_dr_seed0
     python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt        # the paper's set-up, one GPU
     python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt --objective net_saving \\
         --run-name unreg                                                         # Appendix A
