@@ -7,7 +7,8 @@ closed-loop flow episode from the same turbulent initial state: 8 actuations of
 settling, then 70 scored actuations (29.75 time units) of 50 solver steps each.
 
 Launch:
-    python refine_es.py                                   # CPU demo (about a minute on 2 cores): runs/es_demo_dr_seed0
+    python refine_es.py                                   # CPU demo (2 min on 2 cores; 70 s with --threads 2 on an
+                                                          # idle machine): runs/es_demo_dr_seed0
     python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt        # the paper's set-up, one GPU
     python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt --objective net_saving \\
         --run-name unreg                                                         # Appendix A
@@ -70,6 +71,7 @@ class Args:
     device: str = S.option("auto", "cuda, cuda:N, cpu or auto (cuda when available); under torchrun each rank "
                            "takes its LOCAL_RANK's GPU", type=S.device_name)
     dtype: str = S.option("float32", "solver and policy precision: float32 or float64", choices=("float32", "float64"))
+    threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
     seed: int = S.option(0, "base seed; perturbation k of generation g is drawn from seed (seed, g, k)")
     resume: bool = S.option(False, "continue from RUNS_DIR/NAME/es_state.pt (same seed and device give the same "
                             "result; an error if there is none)")
@@ -391,6 +393,7 @@ def main(argv=None):
 
 
 def run(a: Args, argv=None) -> int:
+    S.set_threads(a.threads)
     device = S.pick_device(a.device)
     preset, why = resolve_preset(a, device.type == "cuda")
     if a.preset == "auto" and preset == "demo":          # a newcomer's first run: small and quick
