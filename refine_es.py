@@ -29,7 +29,10 @@ rank evaluates a slice of the population; the noise is regenerated from seeds on
 rank, so only fitness scalars travel, and the result equals the single-process run.
 Outputs under RUNS_DIR/NAME/ (runs/NAME by default): es_log.jsonl (one line per candidate), es_summary.json,
 es_curve.png, policy checkpoints (mean, best, deployed) and es_state.pt (resume).
-Generations are numbered from 1 in all of them and on the screen. A generation in which no
+Generations are numbered from 1 in all of them and on the screen. es_state.pt records the
+initial field's content checksum: a run resumed on another field (one regenerated on another
+machine need not be bit-identical) re-measures the uncontrolled reference on it, says so, and
+compares candidates (best, deployed) only among those scored on the current field. A generation in which no
 candidate is valid (every one blew up or tripped the relaminarisation guard) stops the run
 with an error: it has no gradient, and nothing of it is deployed.
 """
@@ -262,14 +265,27 @@ def resolve_preset(a: Args, on_cuda: bool) -> tuple[str, str]:
                     "pass --preset paper on a GPU for the paper's set-up")
 
 
-def load_init(path: str, cfg, a: Args) -> dict:
+def field_sha256(f: dict) -> str:
+    """Content checksum of member 0 of a field's u, v, w, p as stored: the initial state every
+    candidate starts from, recorded in es_state.pt (a regenerated field need not be bit-identical)."""
+    import hashlib
+    h = hashlib.sha256()
+    for k in ("u", "v", "w", "p"):
+        x = np.ascontiguousarray(np.asarray(f[k][0]))
+        h.update(k.encode() + str(x.dtype).encode() + str(x.shape).encode())
+        h.update(x.tobytes())
+    return h.hexdigest()
+
+
+def load_init(path: str, cfg, a: Args) -> tuple[dict, str]:
+    """(member 0's u, v, w, p as tensors, the field's content checksum)."""
     if not os.path.isfile(path):
         raise ESError(f"initial field not found: {path} (make one with solver.py, see README)")
     f = S.load_field(path)
     shp = (cfg.nz, cfg.ny, cfg.nx)
     if f["u"].shape[1:] != shp:
         raise ESError(f"{path} holds a {f['u'].shape[1:]} field, the grid is {shp}")
-    return {k: torch.as_tensor(np.asarray(f[k][0])) for k in ("u", "v", "w", "p")}
+    return {k: torch.as_tensor(np.asarray(f[k][0])) for k in ("u", "v", "w", "p")}, field_sha256(f)
 
 
 PICKLE_HINT = "if you trust its source, pass --allow-pickle"
@@ -414,7 +430,7 @@ def run(a: Args, argv=None) -> int:
                            else os.path.join("runs", "fields", f"{preset}_field.h5"))
     warm_path = a.warm_start or os.path.join(ROOT, "policies", "gru_marl_mfu.pt")
     # every input is checked before anything is written (or any process group is formed)
-    fields = load_init(init_path, cfg, a)
+    fields, sha = load_init(init_path, cfg, a)
     net, warm_meta = load_warm_start(warm_path, a, demo=preset == "demo" and not a.warm_start)
     m0 = P.get_flat(net).double()
     d = m0.numel()
@@ -429,14 +445,15 @@ def run(a: Args, argv=None) -> int:
             for f in stale:                              # --overwrite: nothing of the old run outlives it
                 os.remove(os.path.join(out, f))
         os.makedirs(out, exist_ok=True)
-        return _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_meta, m0, out,
+        return _refine(a, cfg, preset, why, rank, world, device, dtype, (fields, sha), net, warm_meta, m0, out,
                        init_path, st)
     finally:
         S.discard_new_dirs(made)                         # only if nothing was written
 
 
-def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_meta, m0, out, init_path, st):
+def _refine(a, cfg, preset, why, rank, world, device, dtype, init, net, warm_meta, m0, out, init_path, st):
     log = (lambda *m: print(*m, flush=True)) if rank == 0 else (lambda *m: None)
+    fields, sha = init
     if why:
         log(why)
     log(f"warm start: {warm_meta['warm_start']}")
@@ -460,6 +477,20 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_m
             raise ESError(f"{state_path}: unreadable optimiser state ({type(e).__name__})") from None
         hist, records, means, ref, gen0 = st["history"], st["records"], st["means"], st["ref"], st["generation"]
         log(f"resumed {state_path} after generation {gen0}")
+    # the initial fields the run has scored on: [{sha256, first_generation, reference}], the last one current.
+    # A field regenerated on another machine may differ: its reference is re-measured, and candidates are
+    # compared (best, deployed) only among the generations scored on the current field.
+    fields_seen = list(st.get("fields") or []) if st is not None else []
+    if st is not None and not fields_seen:               # a state from before checksums: its field is taken as this
+        fields_seen = [dict(sha256=sha, first_generation=1, reference=ref, assumed=True)]
+    if not fields_seen or fields_seen[-1]["sha256"] != sha:
+        if fields_seen:
+            log(f"initial field {S.project_path(init_path)} (sha256 {sha[:12]}) differs from the one generations "
+                f"{fields_seen[-1]['first_generation']}..{gen0} were scored on ({fields_seen[-1]['sha256'][:12]}): "
+                "the uncontrolled reference is re-measured on it, and from here on candidates are compared only "
+                "with those scored on it")
+            ref = None
+        fields_seen.append(dict(sha256=sha, first_generation=gen0 + 1, reference=None))
 
     # the uncontrolled reference over the same window from the same state (measured once)
     if ref is None:
@@ -480,6 +511,8 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_m
                           "check the initial field")
         log(f"reference (uncontrolled, same initial field and window): dpdx = {ref['dpdx']:.6f}, "
             f"u' rms at z_d = {ref['urms_last']:.4f} ({time.time() - t0:.1f} s)")
+    fields_seen[-1]["reference"] = ref
+    tag = sha[:12]
     reft = {k: torch.tensor(v, dtype=torch.float64, device=device) for k, v in ref.items()}
 
     from tqdm import tqdm
@@ -509,7 +542,7 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_m
         if world > 1:
             dist.all_reduce(table)                       # each row is filled by exactly one rank
         table = table.cpu()
-        rec = [dict(generation=gen, index=i, pair=i // 2, sign="+" if i % 2 == 0 else "-",
+        rec = [dict(generation=gen, index=i, pair=i // 2, sign="+" if i % 2 == 0 else "-", field=tag,
                     **{c: float(table[i, j]) for j, c in enumerate(cols)}) for i in range(pop)]
         for r in rec:
             r["guard"], r["healthy"] = bool(r["guard"] > 0.5), bool(r["healthy"] > 0.5)
@@ -535,7 +568,7 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_m
         opt.step()
         means.append(m)
         records.extend(rec)
-        hist.append(dict(generation=gen, best_fitness=max(r["fitness"] for r in ok),
+        hist.append(dict(generation=gen, field=tag, best_fitness=max(r["fitness"] for r in ok),
                          mean_dr=float(np.mean([r["dr"] for r in ok])),
                          mean_fitness=float(np.mean([r["fitness"] for r in ok])),
                          mean_penalty=float(np.mean([r["penalty"] for r in ok])),
@@ -543,9 +576,10 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_m
                          sec_per_actuation=sum(e.sec_per_actuation for e in evaluators.values())))
         if rank == 0:
             state = dict(mean=mean.detach().clone(), adam=opt.state_dict(), history=hist, records=records,
-                         means=means, ref=ref, generation=gen, args=dataclasses.asdict(a))
+                         means=means, ref=ref, generation=gen, args=dataclasses.asdict(a), fields=fields_seen)
             S.atomic_write(state_path, lambda tmp: torch.save(state, tmp))
-            write_outputs(out, a, cfg, preset, hist, records, means, mean.detach(), net, warm_meta, ref, d, init_path)
+            write_outputs(out, a, cfg, preset, hist, records, means, mean.detach(), net, warm_meta, ref, d, init_path,
+                          fields_seen)
         h = hist[-1]
         log(f"generation {gen}: best fitness {h['best_fitness']:.4f}, mean DR {h['mean_dr']:.4f}, "
             f"mean penalty {h['mean_penalty']:.4f}, {h['n_flagged']} flagged, {h['seconds']:.1f} s "
@@ -564,11 +598,13 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, fields, net, warm_m
     return 0
 
 
-def write_outputs(out, a, cfg, preset, hist, records, means, mean, net, warm_meta, ref, d, init_path):
+def write_outputs(out, a, cfg, preset, hist, records, means, mean, net, warm_meta, ref, d, init_path, fields_seen):
     """es_log.jsonl, es_summary.json, es_curve.png and the mean/best/deployed policies."""
     S.write_text(os.path.join(out, "es_log.jsonl"),
                  "".join(json.dumps(S.strict_json(r), allow_nan=False) + "\n" for r in records))
-    ok = [r for r in records if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])]
+    tag = fields_seen[-1]["sha256"][:12]                # best and deployed: among candidates of the current field
+    ok = [r for r in records if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])
+          and r.get("field", tag) == tag]
     best = max(ok, key=lambda r: r["fitness"])           # every generation has a valid candidate
     near = [r for r in ok if r["fitness"] >= best["fitness"] - a.tolerance] or [best]
     deployed = min(near, key=lambda r: r["penalty"])
@@ -589,6 +625,7 @@ def write_outputs(out, a, cfg, preset, hist, records, means, mean, net, warm_met
     args.update(init=S.project_path(a.init), warm_start=S.project_path(a.warm_start))
     summary = dict(preset=preset, objective=a.objective, args=args, init=S.project_path(init_path),
                    warm_start=warm_meta["warm_start"], generation_numbering="from 1", reference=ref,
+                   field_sha256=fields_seen[-1]["sha256"], fields=fields_seen,
                    best_fitness=[h["best_fitness"] for h in hist], mean_dr=[h["mean_dr"] for h in hist],
                    mean_fitness=[h["mean_fitness"] for h in hist], mean_penalty=[h["mean_penalty"] for h in hist],
                    n_flagged=[h["n_flagged"] for h in hist], seconds=[h["seconds"] for h in hist],

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import refine_es  # noqa: E402
 import solver as S  # noqa: E402
 
 num = S.number
@@ -49,17 +50,6 @@ class Args:
     device: str = S.option("auto", "cuda, cuda:N, cpu or auto", type=S.device_name)
     dtype: str = S.option("float32", "float32 or float64", choices=("float32", "float64"))
     threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
-
-
-def field_sha256(f: dict) -> str:
-    """Content checksum of member 0 of a field file's u, v, w, p as stored (refine_es.py's)."""
-    import hashlib
-    h = hashlib.sha256()
-    for k in ("u", "v", "w", "p"):
-        a = np.ascontiguousarray(np.asarray(f[k][0]))
-        h.update(k.encode() + str(a.dtype).encode() + str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def tile_memory(u: torch.Tensor, ty: int, tx: int) -> dict:
@@ -129,7 +119,7 @@ def run(a: Args) -> int:
     S.save_field(a.out, flow, extra=dict(made_by=" ".join(["benchmarks/make_paper_field.py"] + sys.argv[1:]),
                                          tiled_from=S.project_path(a.bank), tile=json.dumps(list(a.tile)),
                                          noise_seed=a.seed))
-    sha = field_sha256(S.load_field(a.out))
+    sha = refine_es.field_sha256(S.load_field(a.out))
     stem = os.path.splitext(a.out)[0]
     S.write_text(stem + ".jsonl", "".join(json.dumps(S.strict_json(r), allow_nan=False) + "\n" for r in rows))
     late = rows[len(rows) // 2:]

@@ -269,3 +269,36 @@ def test_resume_reads_a_state_made_before_the_flags_were_renamed(tiny_field):
     assert r.returncode == 2 and "--lambda-e 0.1 (given 0.3)" in r.stderr, r.stderr
     run(es_cmd(d, "old", "--resume", gens=2), d)
     assert torch.load(path, weights_only=True)["generation"] == 2
+
+
+def test_resume_on_a_regenerated_field_re_measures_the_reference(tiny_field):
+    """The state records the initial field's checksum. Resumed on the same field, nothing changes;
+    on another one (a field regenerated on another machine), the uncontrolled reference is measured
+    again and best/deployed are chosen only among candidates scored on the current field."""
+    d = tiny_field
+    other = d / "tiny_other.h5"
+    if not other.is_file():
+        f = S.Channel(S.Config.preset("demo", nx=16, ny=16, nz=12, det_index=5), dtype=torch.float32)
+        f.init_laminar(noise=0.3, vortices=0.3, seed=4)
+        f.advance(10)
+        S.save_field(str(other), f)
+    run(es_cmd(d, "regen", gens=1), d)
+    path = d / "runs" / "regen" / "es_state.pt"
+    st1 = torch.load(path, weights_only=True)
+    assert len(st1["fields"]) == 1 and st1["fields"][0]["sha256"] == R.field_sha256(S.load_field(str(d / "tiny.h5")))
+    r = run(es_cmd(d, "regen", "--resume", gens=2), d)                       # same field: same reference
+    assert "differs" not in r.stdout
+    st2 = torch.load(path, weights_only=True)
+    assert len(st2["fields"]) == 1 and st2["ref"] == st1["ref"]
+    cmd = es_cmd(d, "regen", "--resume", gens=3)
+    cmd[cmd.index("--init") + 1] = str(other)
+    r = run(cmd, d)
+    assert "differs from the one generations 1..2 were scored on" in r.stdout, r.stdout
+    st3 = torch.load(path, weights_only=True)
+    assert [f["first_generation"] for f in st3["fields"]] == [1, 3]
+    assert st3["ref"] != st1["ref"] and st3["fields"][0]["reference"] == st1["ref"]
+    tags = {rec["generation"]: rec["field"] for rec in st3["records"]}
+    assert tags[1] == tags[2] != tags[3] == st3["fields"][1]["sha256"][:12]
+    s = json.load(open(d / "runs" / "regen" / "es_summary.json"))
+    assert s["deployed"]["generation"] == 3 and s["best"]["generation"] == 3
+    assert s["field_sha256"] == st3["fields"][1]["sha256"]
