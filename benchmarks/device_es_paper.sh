@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# One resumable job of the paper-domain refinement on a GPU machine, its files copied to $OUT (8 at most).
+#   GENS=2 bash benchmarks/device_es_paper.sh      # two more generations (3.7 min each on one H100)
+# A fresh machine first makes runs/fields/paper_field.h5 (benchmarks/make_paper_field.py, ~2 min) and
+# restores the ES state committed in results/paper/es/; refine_es.py compares that field's checksum with
+# the state's and re-measures the uncontrolled reference if it differs.
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+RUN=${RUN:-es_paper}; KEEP=results/paper/es; GENS=${GENS:-2}
+POLICY=${POLICY:-policies/gru_marl_mfu.pt}; FIELD=runs/fields/paper_field.h5
+OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN" runs/fields
+nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
+if [ ! -f "$FIELD" ]; then
+  python benchmarks/make_paper_field.py --time "${FIELD_TIME:-300}" > runs/fields/paper_field.log 2>&1 || { tail runs/fields/paper_field.log; exit 1; }
+  tail -1 runs/fields/paper_field.log
+fi
+cp runs/fields/paper_field.json "$OUT/" 2>/dev/null
+if [ ! -f "runs/$RUN/es_state.pt" ] && [ -f "$KEEP/es_state.pt" ]; then
+  cp "$KEEP"/es_state.pt "$KEEP"/es_log.jsonl "runs/$RUN/" && echo "fresh machine: ES state restored from $KEEP"
+fi
+DONE=0; ARGS=""
+if [ -f "runs/$RUN/es_state.pt" ]; then
+  DONE=$(python -c "import torch; print(torch.load('runs/$RUN/es_state.pt', weights_only=True)['generation'])"); ARGS="--resume"
+fi
+TOTAL=$(( DONE + GENS )); [ "$TOTAL" -gt "${MAX_GENS:-8}" ] && TOTAL=${MAX_GENS:-8}
+echo "generations done: $DONE; running to $TOTAL"
+timeout -s INT "${LIMIT:-540}" python refine_es.py --preset paper --init "$FIELD" --warm-start "$POLICY" \
+  --run-name "$RUN" --generations "$TOTAL" $ARGS ${EXTRA:-} > "$OUT/es.log" 2>&1; rc=$?
+tr '\r' '\n' < "$OUT/es.log" | grep -v -E "it/s|s/it|act/s" | tail -25
+for f in es_state.pt es_log.jsonl es_summary.json es_curve.png policy_deployed.pt policy_mean.pt; do
+  cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
+done
+ls -la "$OUT"
+exit $rc
