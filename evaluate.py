@@ -767,7 +767,9 @@ def main(argv=None) -> int:
         cfg.run_name = f"eval__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
     made = S.new_dirs(os.path.join(cfg.runs_dir, cfg.run_name)) if cfg.run_name else []
     try:
-        return S.report_errors(lambda: run(cfg), EvalError, P.CheckpointError)
+        return S.report_errors(lambda: run(cfg), EvalError, P.CheckpointError,
+                               interrupted="interrupted: the last checkpoint.pt in the run folder continues with "
+                                           "--resume (SIGTERM instead stops after the current interval and saves)")
     finally:
         S.discard_new_dirs(made)  # a run that failed before writing leaves no empty folder
 

@@ -1086,7 +1086,9 @@ def train(args, cfg, device, ckpt):
 def main(argv=None):
     global T_START
     T_START = time.perf_counter()   # --time-budget counts the whole invocation: set-up and compilation too
-    return S.report_errors(lambda: train(*setup(argv)), ConfigError, P.CheckpointError)
+    return S.report_errors(lambda: train(*setup(argv)), ConfigError, P.CheckpointError,
+                           interrupted="interrupted: the last checkpoint.pt in the run folder (saved at an episode's "
+                                       "end) continues with --resume")
 
 
 if __name__ == "__main__":

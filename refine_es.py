@@ -402,7 +402,9 @@ def next_command(a: Args, preset: str, cfg, init_path: str, out: str) -> str:
 def main(argv=None):
     a = parse_args(argv)
     try:
-        return S.report_errors(lambda: run(a, argv), ESError, P.CheckpointError)
+        return S.report_errors(lambda: run(a, argv), ESError, P.CheckpointError,
+                               interrupted="interrupted: es_state.pt in the run folder continues with --resume "
+                                           "(the generation in progress is run again)")
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

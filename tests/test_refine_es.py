@@ -302,3 +302,18 @@ def test_resume_on_a_regenerated_field_re_measures_the_reference(tiny_field):
     s = json.load(open(d / "runs" / "regen" / "es_summary.json"))
     assert s["deployed"]["generation"] == 3 and s["best"]["generation"] == 3
     assert s["field_sha256"] == st3["fields"][1]["sha256"]
+
+
+def test_ctrl_c_is_one_line_and_status_130(tiny_field):
+    d = tiny_field
+    p = subprocess.Popen(es_cmd(d, "ctrlc", "--steps-per-actuation", "40", gens=3), cwd=d, env=ENV,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not (d / "runs" / "ctrlc").is_dir() and time.time() - t0 < 120:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err[-2000:]
+    lines = [x for x in err.splitlines() if x.strip() and not x.startswith("gen ")]
+    assert lines[-1].startswith("interrupted: es_state.pt") and "Traceback" not in err, err[-2000:]
