@@ -2,6 +2,7 @@
 # One resumable chunk of the mfu pre-training on a GPU machine, its files copied to $OUT (8 at most).
 #   BUDGET=470 bash benchmarks/device_pretrain.sh            # resumes runs/$RUN, else the committed
 #   BENCH=1 BUDGET=430 bash benchmarks/device_pretrain.sh    # checkpoint in results/pretrain/$RUN
+#   EVAL=100 BUDGET=330 bash benchmarks/device_pretrain.sh    # then the actor evaluated on the mfu, 100 t.u.
 # On a machine that ran the previous chunk, runs/$RUN/buffer.pt continues the replay buffer exactly;
 # on a fresh one the run refills it (pretrain_marl.py logs that as a flush).
 set -uo pipefail
@@ -21,6 +22,13 @@ tr '\r' '\n' < "$OUT/train.log" | grep -v -E "^(marl|spin-up):" | tail -30
 for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt; do   # 8 files come back at most
   [ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
 done
+if [ -n "${EVAL:-}" ]; then   # EVAL=T: the actor as it stands, evaluated on the mfu over T time units
+  E=eval_mfu_$RUN; T=$EVAL
+  timeout "${EVAL_LIMIT:-150}" python evaluate.py --preset mfu --init data/mfu_bank.h5 --gru-marl "runs/$RUN/policy.pt" \
+    --cases noctrl,opposition,gru_marl --window-learnt "$T" --window-baseline "$T" --run-name "$E" --overwrite \
+    --no-progress > "$OUT/eval.log" 2>&1; echo "eval rc=$?"; tail -12 "$OUT/eval.log"
+  cp "runs/$E/summary.json" "$OUT/eval_summary.json" 2>/dev/null
+fi
 [ -f "$OUT/mfu_bank.h5" ] || [ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null
 python - "$OUT/log.jsonl" <<'PY' 2>/dev/null
 import json, sys
