@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The full four-case evaluation at the paper's windows (settle 8 intervals, 100 t.u. noctrl and
-# opposition, 500 t.u. for the learnt cases) on the paper domain, timed (issue 6). Resumable:
+# opposition, 500 t.u. for the learnt cases) on the paper domain, timed. Resumable:
 # a device command lasts at most 10 minutes, so each call runs until STOP seconds, checkpoints
 # (SIGTERM from timeout), and the next call continues with the same command (on the same warm
 # machine: the checkpoint is too large to carry back). Without trained

@@ -13,7 +13,7 @@
 #   OPP     opposition held (every 0) vs continuous (every 1) on the mfu, window WOPP t.u.
 #   MARL    a one-episode pretraining chunk on the mfu (throughput)
 # First runs compile: the float32 CUDA default (the compiled CN sweep) autotunes for 60-120 s per
-# grid shape on a fresh machine (session 8), hence the stage time-outs (env *_S).
+# grid shape on a fresh machine, hence the stage time-outs (env *_S).
 # Small results are packed into $OUT/results.tgz (the device returns at most 8 files). Needs
 # runs/fields/mfu_field.h5 (carry runs/fields). Examples:
 #   bash benchmarks/device_measure.sh                                  # bench + profile + ES
