@@ -17,7 +17,11 @@ print(json.dumps({k: s[k] for k in ("sim_time", "ms_per_step", "re_tau", "u_tau"
                   if k in s}))
 PY
 ls -l data/mfu_bank.h5
+# the bank run's second half (8 flows x 150 t.u.) is also an mfu validation against MKM: PNG, JSON, CSV
+mkdir -p runs/mfu_bank8/valid && python benchmarks/compare_mkm.py runs/mfu_bank8 --out runs/mfu_bank8/valid/mfu_bank \
+  && cp runs/mfu_bank8/summary.json runs/mfu_bank8/valid/mfu_bank_summary.json || echo "MKM comparison failed"
 if [ -n "${OUT:-}" ]; then   # files over 16 MiB do not come back from a lent machine: halves then
+  tar czf "$OUT/mfu_bank_valid.tgz" -C runs/mfu_bank8/valid . 2>/dev/null
   if [ "$(stat -c %s data/mfu_bank.h5)" -le 16777216 ]; then cp data/mfu_bank.h5 "$OUT/"
   else split -n 2 -d data/mfu_bank.h5 "$OUT/mfu_bank.h5.part"; echo "bank split: cat mfu_bank.h5.part0* > data/mfu_bank.h5"; fi
 fi
