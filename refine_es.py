@@ -453,6 +453,107 @@ def run(a: Args, argv=None) -> int:
         S.discard_new_dirs(made)                         # only if nothing was written
 
 
+COLS = ("fitness", "dr", "penalty", "net_saving", "guard", "healthy", "pen_t", "pen_s", "pen_0",
+        "pen_e", "wall_power", "ke_flux", "bad_time")      # one row of a generation's fitness table
+
+
+def restore(st, mean, opt, state_path, log):
+    """(history, records, means, reference, generations done) of a resumed state, mean and Adam loaded."""
+    if st is None:
+        return [], [], [], None, 0
+    with torch.no_grad():
+        mean.copy_(st["mean"])
+    try:
+        opt.load_state_dict(st["adam"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise ESError(f"{state_path}: unreadable optimiser state ({type(e).__name__})") from None
+    log(f"resumed {state_path} after generation {st['generation']}")
+    return st["history"], st["records"], st["means"], st["ref"], st["generation"]
+
+
+def track_field(st, sha, ref, gen0, init_path, log):
+    """(fields scored on, reference or None to measure): [{sha256, first_generation, reference}], the last
+    one current. A field regenerated on another machine may differ: its reference is re-measured, and
+    candidates are compared (best, deployed) only among the generations scored on the current field."""
+    seen = list(st.get("fields") or []) if st is not None else []
+    if st is not None and not seen:                      # a state from before checksums: its field is taken as this
+        seen = [dict(sha256=sha, first_generation=1, reference=ref, assumed=True)]
+    if not seen or seen[-1]["sha256"] != sha:
+        if seen:
+            log(f"initial field {S.project_path(init_path)} (sha256 {sha[:12]}) differs from the one generations "
+                f"{seen[-1]['first_generation']}..{gen0} were scored on ({seen[-1]['sha256'][:12]}): "
+                "the uncontrolled reference is re-measured on it, and from here on candidates are compared only "
+                "with those scored on it")
+            ref = None
+        seen.append(dict(sha256=sha, first_generation=gen0 + 1, reference=None))
+    return seen, ref
+
+
+def measure_reference(cfg, fields, a, device, dtype, rank, world, log) -> dict:
+    """The uncontrolled episode over the same window from the same state: rank 0 runs it, all get it."""
+    t0 = time.time()
+    vec = torch.zeros(3, dtype=torch.float64, device=device)
+    if rank == 0:
+        ev = Evaluator(cfg, fields, 1, a, device, dtype)
+        refsc = ev.episode(P.ZeroController())
+        del ev
+        vec = torch.stack([refsc["dpdx"][0], refsc["dpdx_last"][0], refsc["urms_last"][0]])
+    if world > 1:
+        dist.broadcast(vec, 0)
+    ref = dict(dpdx=float(vec[0]), dpdx_last=float(vec[1]), urms_last=float(vec[2]))
+    if not all(math.isfinite(v) for v in ref.values()) or ref["dpdx"] >= 0:
+        raise ESError(f"the uncontrolled reference episode is not a turbulent channel (dp/dx = {ref['dpdx']:.3g}): "
+                      "check the initial field")
+    log(f"reference (uncontrolled, same initial field and window): dpdx = {ref['dpdx']:.6f}, "
+        f"u' rms at z_d = {ref['urms_last']:.4f} ({time.time() - t0:.1f} s)")
+    return ref
+
+
+def score_population(thetas, mine, chunk, evaluators, cfg, fields, a, device, dtype, reft, bar, world):
+    """The generation's fitness table (population x COLS): this rank's candidates in chunks of the
+    solver batch, one population-batched policy per chunk, the rows summed over the ranks."""
+    table = torch.zeros(len(thetas), len(COLS), dtype=torch.float64, device=device)
+    for c0 in range(0, len(mine), chunk):
+        idx = mine[c0:c0 + chunk]
+        if len(idx) not in evaluators:
+            evaluators[len(idx)] = Evaluator(cfg, fields, len(idx), a, device, dtype)
+        ev = evaluators[len(idx)]
+        params = torch.stack([thetas[i] for i in idx]).to(device, dtype)
+        ctrl = P.GRUController(params, batch=len(idx), grid=ev.grid, reset_every=a.reset_every)
+        sc = fitness_from_scores(ev.episode(ctrl, bar), reft, a)
+        for j, i in enumerate(idx):
+            table[i] = torch.stack([sc[c][j].double() for c in COLS])
+    if world > 1:
+        dist.all_reduce(table)                           # each row is filled by exactly one rank
+    return table.cpu()
+
+
+def rank_fitness(table, gen, tag, gi, state_path, log):
+    """(records, valid records, fitness for the ranks): a candidate that blew up or heads for laminar
+    gets the worst rank; a generation without a valid candidate is an error."""
+    pop = table.shape[0]
+    rec = [dict(generation=gen, index=i, pair=i // 2, sign="+" if i % 2 == 0 else "-", field=tag,
+                **{c: float(table[i, j]) for j, c in enumerate(COLS)}) for i in range(pop)]
+    for r in rec:
+        r["guard"], r["healthy"] = bool(r["guard"] > 0.5), bool(r["healthy"] > 0.5)
+    fit = table[:, 0].clone()
+    bad = ~(table[:, 5] > 0.5) | (table[:, 4] > 0.5) | ~torch.isfinite(fit)
+    for r in rec:
+        if not r["healthy"] or not math.isfinite(r["fitness"]):
+            when = f" at t = {r['bad_time']:.2f} of its episode" if math.isfinite(r["bad_time"]) else ""
+            log(f"  candidate {r['index']} of generation {gen}: NaN or CFL blow-up{when}, given the worst rank")
+        elif r["guard"]:
+            log(f"  candidate {r['index']} of generation {gen}: relaminarisation guard, given the worst rank")
+    ok = [r for r in rec if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])]
+    if not ok:
+        kept = f"{state_path} still holds generation {gi}" if gi else "nothing was saved"
+        raise ESError(f"generation {gen}: no valid candidate (all {pop} blew up or tripped the relaminarisation "
+                      f"guard), so there is no gradient; {kept} (a smaller --sigma may help)")
+    good = fit[~bad]
+    fit[bad] = good.min() - 1.0 - torch.arange(int(bad.sum()), dtype=torch.float64)
+    return rec, ok, fit
+
+
 def _refine(a, cfg, preset, why, rank, world, device, dtype, init, net, warm_meta, m0, out, init_path, st):
     log = (lambda *m: print(*m, flush=True)) if rank == 0 else (lambda *m: None)
     fields, sha = init
@@ -469,101 +570,27 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, init, net, warm_met
     # Generations are numbered from 1 everywhere (log, files, plot); gi = generation - 1 seeds the noise.
     mean = m0.clone().requires_grad_(True)
     opt = torch.optim.Adam([mean], lr=a.lr)
-    hist, records, means, ref, gen0 = [], [], [], None, 0
-    if st is not None:
-        with torch.no_grad():
-            mean.copy_(st["mean"])
-        try:
-            opt.load_state_dict(st["adam"])
-        except (KeyError, ValueError, TypeError) as e:
-            raise ESError(f"{state_path}: unreadable optimiser state ({type(e).__name__})") from None
-        hist, records, means, ref, gen0 = st["history"], st["records"], st["means"], st["ref"], st["generation"]
-        log(f"resumed {state_path} after generation {gen0}")
-    # the initial fields the run has scored on: [{sha256, first_generation, reference}], the last one current.
-    # A field regenerated on another machine may differ: its reference is re-measured, and candidates are
-    # compared (best, deployed) only among the generations scored on the current field.
-    fields_seen = list(st.get("fields") or []) if st is not None else []
-    if st is not None and not fields_seen:               # a state from before checksums: its field is taken as this
-        fields_seen = [dict(sha256=sha, first_generation=1, reference=ref, assumed=True)]
-    if not fields_seen or fields_seen[-1]["sha256"] != sha:
-        if fields_seen:
-            log(f"initial field {S.project_path(init_path)} (sha256 {sha[:12]}) differs from the one generations "
-                f"{fields_seen[-1]['first_generation']}..{gen0} were scored on ({fields_seen[-1]['sha256'][:12]}): "
-                "the uncontrolled reference is re-measured on it, and from here on candidates are compared only "
-                "with those scored on it")
-            ref = None
-        fields_seen.append(dict(sha256=sha, first_generation=gen0 + 1, reference=None))
-
-    # the uncontrolled reference over the same window from the same state (measured once)
-    if ref is None:
-        t0 = time.time()
-        refsc = {}
-        if rank == 0:
-            ev = Evaluator(cfg, fields, 1, a, device, dtype)
-            refsc = ev.episode(P.ZeroController())
-            del ev
-        vec = torch.zeros(3, dtype=torch.float64, device=device)
-        if rank == 0:
-            vec = torch.stack([refsc["dpdx"][0], refsc["dpdx_last"][0], refsc["urms_last"][0]])
-        if world > 1:
-            dist.broadcast(vec, 0)
-        ref = dict(dpdx=float(vec[0]), dpdx_last=float(vec[1]), urms_last=float(vec[2]))
-        if not all(math.isfinite(v) for v in ref.values()) or ref["dpdx"] >= 0:
-            raise ESError(f"the uncontrolled reference episode is not a turbulent channel (dp/dx = {ref['dpdx']:.3g}): "
-                          "check the initial field")
-        log(f"reference (uncontrolled, same initial field and window): dpdx = {ref['dpdx']:.6f}, "
-            f"u' rms at z_d = {ref['urms_last']:.4f} ({time.time() - t0:.1f} s)")
+    hist, records, means, ref, gen0 = restore(st, mean, opt, state_path, log)
+    fields_seen, ref = track_field(st, sha, ref, gen0, init_path, log)
+    if ref is None:                                      # measured once per initial field
+        ref = measure_reference(cfg, fields, a, device, dtype, rank, world, log)
     fields_seen[-1]["reference"] = ref
     tag = sha[:12]
     reft = {k: torch.tensor(v, dtype=torch.float64, device=device) for k, v in ref.items()}
 
     from tqdm import tqdm
     evaluators = {}
-    cols = ("fitness", "dr", "penalty", "net_saving", "guard", "healthy", "pen_t", "pen_s", "pen_0",
-            "pen_e", "wall_power", "ke_flux", "bad_time")
     for gi in range(gen0, a.generations):
         gen = gi + 1
         t0 = time.time()
         m = mean.detach().clone()
         xis = [noise(a.seed, gi, k, d) for k in range(a.pairs)]
         thetas = [m + (1 if i % 2 == 0 else -1) * a.sigma * xis[i // 2] for i in range(pop)]
-        table = torch.zeros(pop, len(cols), dtype=torch.float64, device=device)
         bar = tqdm(total=len(mine) * (a.settle + a.score), desc=f"gen {gen}/{a.generations}",
                    unit="act", disable=rank != 0, leave=False)
-        for c0 in range(0, len(mine), chunk):
-            idx = mine[c0:c0 + chunk]
-            if len(idx) not in evaluators:
-                evaluators[len(idx)] = Evaluator(cfg, fields, len(idx), a, device, dtype)
-            ev = evaluators[len(idx)]
-            params = torch.stack([thetas[i] for i in idx]).to(device, dtype)
-            ctrl = P.GRUController(params, batch=len(idx), grid=ev.grid, reset_every=a.reset_every)
-            sc = fitness_from_scores(ev.episode(ctrl, bar), reft, a)
-            for j, i in enumerate(idx):
-                table[i] = torch.stack([sc[c][j].double() for c in cols])
+        table = score_population(thetas, mine, chunk, evaluators, cfg, fields, a, device, dtype, reft, bar, world)
         bar.close()
-        if world > 1:
-            dist.all_reduce(table)                       # each row is filled by exactly one rank
-        table = table.cpu()
-        rec = [dict(generation=gen, index=i, pair=i // 2, sign="+" if i % 2 == 0 else "-", field=tag,
-                    **{c: float(table[i, j]) for j, c in enumerate(cols)}) for i in range(pop)]
-        for r in rec:
-            r["guard"], r["healthy"] = bool(r["guard"] > 0.5), bool(r["healthy"] > 0.5)
-        # a candidate that blew up or heads for laminar gets the worst rank
-        fit = table[:, 0].clone()
-        bad = ~(table[:, 5] > 0.5) | (table[:, 4] > 0.5) | ~torch.isfinite(fit)
-        for r in rec:
-            if not r["healthy"] or not math.isfinite(r["fitness"]):
-                when = f" at t = {r['bad_time']:.2f} of its episode" if math.isfinite(r["bad_time"]) else ""
-                log(f"  candidate {r['index']} of generation {gen}: NaN or CFL blow-up{when}, given the worst rank")
-            elif r["guard"]:
-                log(f"  candidate {r['index']} of generation {gen}: relaminarisation guard, given the worst rank")
-        ok = [r for r in rec if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])]
-        if not ok:
-            kept = f"{state_path} still holds generation {gi}" if gi else "nothing was saved"
-            raise ESError(f"generation {gen}: no valid candidate (all {pop} blew up or tripped the relaminarisation "
-                          f"guard), so there is no gradient; {kept} (a smaller --sigma may help)")
-        good = fit[~bad]
-        fit[bad] = good.min() - 1.0 - torch.arange(int(bad.sum()), dtype=torch.float64)
+        rec, ok, fit = rank_fitness(table, gen, tag, gi, state_path, log)
         g = es_gradient(fit, xis, a.sigma)
         opt.zero_grad()
         mean.grad = -(g - a.l2 * mean.detach())          # ascent with L2 decay, as a loss gradient
@@ -587,17 +614,22 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, init, net, warm_met
             f"mean penalty {h['mean_penalty']:.4f}, {h['n_flagged']} flagged, {h['seconds']:.1f} s "
             f"({h['sec_per_actuation']:.3f} s per actuation of all {len(mine)} candidates)")
     if rank == 0:
-        with open(os.path.join(out, "es_summary.json")) as fh:
-            s = json.load(fh)
-        dep = s["deployed"]
-        log(json.dumps({k: s[k] for k in ("best_fitness", "mean_dr")}))
-        log(f"deployed: generation {dep['generation']}, candidate {dep['index']}, fitness {dep['fitness']:.4f}, "
-            f"DR {100 * dep['dr']:.2f}%, penalty {dep['penalty']:.4f}")
-        log(f"outputs in {out}: es_summary.json (per-generation fitness and DR, the deployed candidate), "
-            "es_curve.png (the refinement curve), es_log.jsonl (every candidate), policy_deployed.pt (the controller "
-            "to evaluate), policy_best.pt, policy_mean.pt, es_state.pt (for --resume)")
-        log(f"next: {next_command(a, preset, cfg, init_path, out)}")
+        report(out, a, preset, cfg, init_path, log)
     return 0
+
+
+def report(out, a, preset, cfg, init_path, log):
+    """The deployed candidate, the outputs and the next command, on the screen."""
+    with open(os.path.join(out, "es_summary.json")) as fh:
+        s = json.load(fh)
+    dep = s["deployed"]
+    log(json.dumps({k: s[k] for k in ("best_fitness", "mean_dr")}))
+    log(f"deployed: generation {dep['generation']}, candidate {dep['index']}, fitness {dep['fitness']:.4f}, "
+        f"DR {100 * dep['dr']:.2f}%, penalty {dep['penalty']:.4f}")
+    log(f"outputs in {out}: es_summary.json (per-generation fitness and DR, the deployed candidate), "
+        "es_curve.png (the refinement curve), es_log.jsonl (every candidate), policy_deployed.pt (the controller "
+        "to evaluate), policy_best.pt, policy_mean.pt, es_state.pt (for --resume)")
+    log(f"next: {next_command(a, preset, cfg, init_path, out)}")
 
 
 def write_outputs(out, a, cfg, preset, hist, records, means, mean, net, warm_meta, ref, d, init_path, fields_seen):
