@@ -13,8 +13,12 @@ nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 if [ ! -f "$FIELD" ]; then
   python benchmarks/make_paper_field.py --time "${FIELD_TIME:-300}" > runs/fields/paper_field.log 2>&1 || { tail runs/fields/paper_field.log; exit 1; }
   tail -1 runs/fields/paper_field.log
+  # the spin-up's second half is the uncontrolled paper-domain validation against MKM (PNG, JSON, CSV)
+  mkdir -p runs/fields/valid && cp runs/fields/paper_field.json runs/fields/valid/ \
+    && python benchmarks/compare_mkm.py runs/fields/paper_stats --out runs/fields/valid/paper > /dev/null \
+    && cp runs/fields/paper_stats/summary.json runs/fields/valid/paper_summary.json || echo "MKM comparison failed"
 fi
-cp runs/fields/paper_field.json "$OUT/" 2>/dev/null
+tar czf "$OUT/paper_field.tgz" -C runs/fields/valid . 2>/dev/null
 if [ ! -f "runs/$RUN/es_state.pt" ] && [ -f "$KEEP/es_state.pt" ]; then
   cp "$KEEP"/es_state.pt "$KEEP"/es_log.jsonl "runs/$RUN/" && echo "fresh machine: ES state restored from $KEEP"
 fi

@@ -10,7 +10,9 @@ that, from u' at the detection plane (z+ ~ 14):
              (the only modes a 4 x 4 tiling has energy in): 1 for the tiled field
 every --every time units, written to runs/fields/paper_field.jsonl. The field after --time is
 runs/fields/paper_field.h5 (solver.py's format); its content checksum (sha256 of u, v, w, p of
-member 0, as refine_es.py computes it) goes to runs/fields/paper_field.json.
+member 0, as refine_es.py computes it) goes to runs/fields/paper_field.json. The spin-up's second half
+(--stats-from) also gives the uncontrolled statistics, runs/fields/paper_stats/ (solver.py's profiles.npz
+and summary.json), which benchmarks/compare_mkm.py compares with Moser-Kim-Mansour.
 
 Launch (GPU; ~1.9 ms a step, 300 time units ~ 70 s on one H100):
     python benchmarks/make_paper_field.py                         # runs/fields/paper_field.h5 (+ .json, .jsonl)
@@ -45,6 +47,10 @@ class Args:
                            type=num(float, lo=0, above=True))
     every: float = S.option(5.0, "time units between two measurements of the tiling's memory",
                             type=num(float, lo=0, above=True))
+    stats_from: float = S.option(-1.0, "time from which the uncontrolled statistics (profiles.npz and summary.json "
+                                 "in STATS, for benchmarks/compare_mkm.py) are accumulated; -1 = half-way",
+                                 type=num(float, lo=-1))
+    stats: str = S.option("runs/fields/paper_stats", "folder of the statistics")
     seed: int = S.option(0, "seed of the noise added to the tiled field")
     out: str = S.option("runs/fields/paper_field.h5", "the field written (and .json, .jsonl beside it)")
     device: str = S.option("auto", "cuda, cuda:N, cpu or auto", type=S.device_name)
@@ -105,12 +111,18 @@ def run(a: Args) -> int:
         return row
 
     measure()
+    stats_step = chunks // 2 if a.stats_from < 0 else int(round(a.stats_from / (n * cfg.dt)))
+    dpdx_win = []                                        # chunk means of dp/dx in the statistics window
     bar = tqdm(range(chunks), desc="spin-up", unit="chunk")
-    for _ in bar:
+    for c in bar:
+        if c == stats_step:
+            flow.stats.start(every=10)
         flow.advance(n)
         if not bool(flow.healthy.all()):
             raise S.SolverError(f"the tiled flow blew up at t = {float(flow.bad_time.min()):.3f}")
         row = measure()
+        if flow.stats.on:
+            dpdx_win.append(row["dpdx"])
         bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k != "t"})
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -120,6 +132,20 @@ def run(a: Args) -> int:
                                          tiled_from=S.project_path(a.bank), tile=json.dumps(list(a.tile)),
                                          noise_seed=a.seed))
     sha = refine_es.field_sha256(S.load_field(a.out))
+    if flow.stats.n:                                     # solver.py's profiles.npz and summary.json, for compare_mkm.py
+        dpdx = float(np.mean(dpdx_win))
+        u_tau = np.sqrt(max(-dpdx * cfg.lz, 0.0))
+        pr = flow.stats.profiles()
+        os.makedirs(a.stats, exist_ok=True)
+
+        def write(tmp):
+            with open(tmp, "wb") as fh:
+                np.savez(fh, zc=flow.grid.zc, zf=flow.grid.zf, nu=cfg.nu, u_tau=np.array([u_tau]), **pr)
+        S.atomic_write(os.path.join(a.stats, "profiles.npz"), write)
+        S.write_json(os.path.join(a.stats, "summary.json"), S.strict_json(dict(
+            preset=a.preset, grid=[cfg.nx, cfg.ny, cfg.nz], dtype=a.dtype, batch=1, steps=flow.nstep, sim_time=flow.t,
+            dpdx_mean=[dpdx], u_tau=[float(u_tau)], re_tau=[float(u_tau / cfg.nu)], stats_samples=flow.stats.n,
+            stats_time=len(dpdx_win) * n * cfg.dt, run=f"{S.project_path(a.out)} spin-up (tiled {ty}x{tx})")))
     stem = os.path.splitext(a.out)[0]
     S.write_text(stem + ".jsonl", "".join(json.dumps(S.strict_json(r), allow_nan=False) + "\n" for r in rows))
     late = rows[len(rows) // 2:]
