@@ -3,6 +3,7 @@
 #   BUDGET=470 bash benchmarks/device_pretrain.sh            # resumes runs/$RUN, else the committed
 #   BENCH=1 BUDGET=430 bash benchmarks/device_pretrain.sh    # checkpoint in results/pretrain/$RUN
 #   EVAL=100 BUDGET=330 bash benchmarks/device_pretrain.sh    # then the actor evaluated on the mfu, 100 t.u.
+#   DEADLINE=$(( $(date +%s) + 500 )) bash benchmarks/device_pretrain.sh   # training ends by then (budget, hard stop)
 # On a machine that ran the previous chunk, runs/$RUN/buffer.pt continues the replay buffer exactly;
 # on a fresh one the run refills it (pretrain_marl.py logs that as a flush).
 set -uo pipefail
@@ -14,7 +15,10 @@ if [ ! -f "runs/$RUN/checkpoint.pt" ] && [ -f "$KEEP/checkpoint.pt" ]; then
   cp "$KEEP/checkpoint.pt" "runs/$RUN/" && echo "fresh machine: checkpoint restored from $KEEP"
 fi
 if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset mfu"; fi
-[ -n "${BENCH:-}" ] && python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
+[ -n "${BENCH:-}" ] && timeout 150 python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
+if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the training must have ended
+  LIMIT=$(( DEADLINE - $(date +%s) )); BUDGET=$(( LIMIT - 60 )); echo "training: budget $BUDGET s, hard stop $LIMIT s"
+fi
 # LIMIT: a hard stop (s) below the call's own, so that whatever was written still gets copied
 timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} \
   > "$OUT/train.log" 2>&1; rc=$?
