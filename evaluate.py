@@ -774,10 +774,63 @@ def main(argv=None) -> int:
         S.discard_new_dirs(made)  # a run that failed before writing leaves no empty folder
 
 
-def run(cfg: Config) -> int:
-    from tqdm import tqdm
+# ----------------------------------------------------------------------------- the run, step by step
+@dataclass
+class Setup:
+    """What the run is, fixed once every input is checked: settings, domain, cases, schedule."""
+    cfg: Config
+    scfg: S.Config
+    out_dir: str
+    device: torch.device
+    dtype: torch.dtype
+    cases: list[Case]
+    T_act: float                 # actuation interval, time units
+    n_settle: int                # actuations before any window opens
+    n_total: int                 # actuations up to the end of the longest window
 
-    # ---- settings: a resumed run takes its saved settings, bar a few run-control flags
+
+@dataclass
+class State:
+    """What changes as the run goes: the batch, what it has gathered, and the invocation's counts."""
+    flow: S.Channel
+    rows: list                   # batch slot b holds case rows[b]
+    alive: torch.Tensor          # per slot, on the device: not diverged
+    controllers: dict            # case name -> controller, for every case
+    acc: Accumulators
+    u_tau_ref: float             # friction velocity of the initial field, the unit of the bins
+    it: int                      # actuations done
+    died: dict                   # case name -> [actuation, t] of its divergence
+    elapsed: float               # wall seconds of the earlier invocations
+    win: torch.Tensor = None     # (n_total, cases) bool: actuation i is inside case j's window
+    snap_at: dict = None         # actuation -> [(case, snapshot slot)]
+    rows_t: torch.Tensor = None  # rows on the device
+    mixed: object = None         # the controllers of the slots, in slot order
+    ran: int = 0                 # actuations of this invocation
+    steps_done: int = 0          # solver steps of this invocation, summed over members
+    wall: float = 0.0            # wall seconds of this invocation's loop
+
+
+def run(cfg: Config) -> int:
+    """The evaluation, top to bottom: settings, set-up, initial state, the loop, the outputs."""
+    cfg, ckpt = settings(cfg)
+    su, init = set_up(cfg, ckpt)
+    st = initial_state(su, ckpt, init)
+    if actuation_loop(su, st):  # stopped early: its checkpoint continues with --resume
+        return 0
+    if cfg.save_fields:
+        S.save_field(os.path.join(su.out_dir, "final_fields.h5"), st.flow,
+                     extra=dict(cases=json.dumps([su.cases[r].name for r in st.rows])))
+    results, files = case_results(su, st)
+    write_summary(su, st, results, files)
+    for name in st.died:
+        print(f"note: case {name} diverged at t={st.died[name][1]:.2f}; it has no stats file")
+    if os.path.exists(os.path.join(su.out_dir, "checkpoint.pt")):  # the run is complete: nothing to resume
+        os.remove(os.path.join(su.out_dir, "checkpoint.pt"))
+    return 0
+
+
+def settings(cfg: Config):
+    """(settings, checkpoint or None): a resumed run takes its saved settings, bar a few run-control flags."""
     ckpt = None
     if cfg.resume and cfg.overwrite:
         raise EvalError("--resume and --overwrite exclude each other")
@@ -798,10 +851,13 @@ def run(cfg: Config) -> int:
         cfg = dataclasses.replace(saved, **{k: getattr(cfg, k) for k in RESUME_OVERRIDES})
     check_settings(cfg)
     S.set_threads(cfg.threads)
+    return cfg, ckpt
+
+
+def set_up(cfg: Config, ckpt):
+    """(Setup, (init fields, tiled) or None): claims the run folder and checks every input before any DNS."""
     out_dir = os.path.join(cfg.runs_dir, cfg.run_name)
     stale = S.claim_run_folder(out_dir, RUN_OUTPUTS, cfg.resume, cfg.overwrite, "checkpoint.pt")
-
-    # ---- set-up: validate every input before any DNS
     scfg = solver_config(cfg)
     device, dtype = device_and_dtype(cfg)
     cases = select_cases(cfg)
@@ -813,15 +869,15 @@ def run(cfg: Config) -> int:
     n_settle = 8 if cfg.settle < 0 else int(round(cfg.settle / T_act))
     for c in cases:
         c.n_win = max(1, int(round(c.window / T_act)))
-    n_total = n_settle + max(c.n_win for c in cases)
-    C = len(cases)
+    su = Setup(cfg, scfg, out_dir, device, dtype, cases, T_act, n_settle, n_settle + max(c.n_win for c in cases))
+    init = None
     if ckpt is not None:
         saved_cases = [(d["name"], d["sha256"]) for d in ckpt["cases"]]
         if saved_cases != [(c.name, c.sha256) for c in cases]:
             raise EvalError("the policies or cases differ from those of the checkpoint "
                             f"(saved: {', '.join(n for n, _ in saved_cases)}); a policy file changed?")
-    else:
-        init_fields, tiled = read_init(cfg, scfg)
+    else:  # read here, so that a bad --init fails before the run folder is touched
+        init = read_init(cfg, scfg)
     inputs = {os.path.realpath(p) for p in [cfg.init] + [c.path for c in cases] if p}
     for name in stale:  # --overwrite, every input good: the previous run's files go (never an input)
         if os.path.realpath(os.path.join(out_dir, name)) not in inputs:
@@ -833,181 +889,216 @@ def run(cfg: Config) -> int:
           f"actuation every {cfg.steps_per_actuation} steps ({T_act:.4g} t.u.), settle {n_settle} "
           f"({n_settle * T_act:.4g} t.u.), windows: "
           + ", ".join(f"{c.name} {c.n_win} ({c.n_win * T_act:.4g} t.u.)" for c in cases) + f" -> {out_dir}")
+    return su, init
 
-    # ---- initial state: the same field for every case, or the checkpoint
+
+def initial_state(su: Setup, ckpt, init) -> State:
+    """The same field for every case (spun up if needed) in one batch, or the batch of the checkpoint."""
+    cfg, scfg, cases, device, dtype = su.cfg, su.scfg, su.cases, su.device, su.dtype
     if ckpt is None:
+        init_fields, tiled = init
         spin = cfg.spinup_time if cfg.spinup_time >= 0 else (300.0 if (init_fields is None or tiled) else 0.0)
         if spin > 0:
-            init_fields = spin_up(cfg, scfg, init_fields, device, dtype, out_dir, spin)
+            init_fields = spin_up(cfg, scfg, init_fields, device, dtype, su.out_dir, spin)
         elif init_fields is None:  # --spinup-time 0 without --init: start from the bare trip
             tmp = S.Channel(scfg, batch=1, device="cpu", dtype=torch.float64)
             tmp.init_laminar(noise=0.3, vortices=0.3, seed=cfg.seed)
             init_fields = {k: getattr(tmp, k)[0].numpy() for k in "uvwp"}
-        rows = list(range(C))
-        flow = build_batch(scfg, C, {**init_fields, "ww": np.zeros((scfg.ny, scfg.nx))}, 0.0, 0,
+        rows = list(range(len(cases)))
+        flow = build_batch(scfg, len(cases), {**init_fields, "ww": np.zeros((scfg.ny, scfg.nx))}, 0.0, 0,
                            device, dtype, cfg.stats_every)
         flow.project()  # w_w = 0 from here; removes any divergence a controlled or tiled field carried
         u_tau_ref = math.sqrt(max(float(flow.wall_shear()[0].mean()), 1e-12))
         controllers = {c.name: make_controller(c, cfg, scfg, device) for c in cases}
-        it0, died, elapsed, alive0 = 0, {}, 0.0, None
+        it, died, elapsed, alive = 0, {}, 0.0, torch.ones(len(rows), dtype=torch.bool)
     else:
         rows = list(ckpt["rows"])
         flow = build_batch(scfg, len(rows), {k: ckpt["fields"][k] for k in ("u", "v", "w", "p", "ww")},
                            ckpt["t"], ckpt["nstep"], device, dtype, cfg.stats_every)
         u_tau_ref = float(ckpt["u_tau_ref"])
         controllers = {c.name: make_controller(c, cfg, scfg, device) for c in cases}
-        for name, st in ckpt["controllers"].items():
-            controllers[name].load_state_dict(st)
-        it0, died, elapsed = int(ckpt["it"]), dict(ckpt["died"]), float(ckpt["elapsed"])
-        alive0 = ckpt["alive"]
+        for name, sd in ckpt["controllers"].items():
+            controllers[name].load_state_dict(sd)
+        it, died, elapsed = int(ckpt["it"]), dict(ckpt["died"]), float(ckpt["elapsed"])
+        alive = ckpt["alive"].bool()
         torch.set_rng_state(ckpt["rng"])
     bins = dict(pdf_bins=cfg.pdf_bins, map_bins=cfg.map_bins, action_bins=cfg.action_bins,
                 pdf_u=cfg.pdf_range_u * u_tau_ref, pdf_w=cfg.pdf_range_w * u_tau_ref,
                 map_u=cfg.map_range_u * u_tau_ref, map_w=cfg.map_range_w * u_tau_ref)
-    acc = Accumulators(C, n_total, scfg.nz, scfg.ny, scfg.nx, cfg.snapshots, bins, device, dtype)
+    acc = Accumulators(len(cases), su.n_total, scfg.nz, scfg.ny, scfg.nx, cfg.snapshots, bins, device, dtype)
     if ckpt is not None:
         acc.load_state_dict(ckpt["acc"])
-    # case c is averaged over actuations [n_settle, n_settle + n_win); snapshots evenly inside
-    win = torch.zeros(n_total, C, dtype=torch.bool)
+    # case j is averaged over actuations [n_settle, n_settle + n_win); its snapshots evenly inside
+    win = torch.zeros(su.n_total, len(cases), dtype=torch.bool)
     snap_at = {}
     for j, c in enumerate(cases):
-        win[n_settle: n_settle + c.n_win, j] = True
+        win[su.n_settle: su.n_settle + c.n_win, j] = True
         for k, i in enumerate(snap_index(c.n_win, cfg.snapshots)):
-            snap_at.setdefault(n_settle + int(i), []).append((j, k))
-    win = win.to(device)
+            snap_at.setdefault(su.n_settle + int(i), []).append((j, k))
+    st = State(flow, rows, alive.to(device), controllers, acc, u_tau_ref, it, died, elapsed,
+               win=win.to(device), snap_at=snap_at)
+    set_rows(su, st, rows)
+    return st
 
-    def opp_rows(rows):
-        return [b for b, r in enumerate(rows) if cases[r].name == "opposition"]
 
-    def batch_objects(rows):
-        rows_t = torch.tensor(rows, dtype=torch.long, device=device)
-        mixed = P.Mixed([(controllers[cases[r].name], 1) for r in rows])
-        return rows_t, mixed
-    rows_t, mixed = batch_objects(rows)
-    alive = (torch.ones(len(rows), dtype=torch.bool) if alive0 is None else alive0.bool()).to(device)
+def set_rows(su: Setup, st: State, rows):
+    """Batch slot b holds case rows[b]: the slots' case indices on the device and their controllers."""
+    st.rows = rows
+    st.rows_t = torch.tensor(rows, dtype=torch.long, device=su.device)
+    st.mixed = P.Mixed([(st.controllers[su.cases[r].name], 1) for r in rows])
 
-    def save_checkpoint(it_next):
-        state = dict(version=1, config=dataclasses.asdict(cfg), it=it_next, t=flow.t, nstep=flow.nstep,
-                     rows=list(rows), u_tau_ref=u_tau_ref, died=died, elapsed=elapsed + time.time() - t_start,
-                     cases=[dict(name=c.name, path=c.path, sha256=c.sha256) for c in cases],
-                     fields={k: v.detach().cpu().clone() for k, v in flow.state().items()},
-                     alive=alive.cpu(), acc=acc.state_dict(), rng=torch.get_rng_state(),
-                     controllers={cases[r].name: _cpu(controllers[cases[r].name].state_dict()) for r in rows})
-        S.atomic_write(os.path.join(out_dir, "checkpoint.pt"), lambda tmp: torch.save(state, tmp))
 
-    def n_end_now():
-        return n_settle + max(c.n_win for j, c in enumerate(cases) if c.name not in died)
+def n_end(su: Setup, st: State) -> int:
+    """Actuations the run needs now: up to the end of the longest window of a case not diverged."""
+    return su.n_settle + max(c.n_win for c in su.cases if c.name not in st.died)
 
-    # ---- the loop: one actuation interval per iteration, all cases side by side
+
+def actuation_loop(su: Setup, st: State) -> bool:
+    """One actuation interval per iteration, all cases side by side; True when stopped early (checkpointed)."""
+    from tqdm import tqdm
+    cfg = su.cfg
     # SIGTERM (a scheduler's time limit) ends the run after the current interval, with a checkpoint
     term = []
     prev_handler = signal.signal(signal.SIGTERM, lambda *_: term.append(1))
     t_start = time.time()
-    steps_done = 0
-    bar = tqdm(total=n_end_now(), initial=it0, desc="evaluate", unit="act", disable=not cfg.progress)
-    it, ran, stopped = it0, 0, False
+    bar = tqdm(total=n_end(su, st), initial=st.it, desc="evaluate", unit="act", disable=not cfg.progress)
+    stopped = False
     try:
-        while it < n_end_now():
-            u_d, w_d = flow.detection_plane()
-            ww, a = mixed.act(u_d, w_d)
-            ww = torch.where(alive[:, None, None], ww, 0.0)  # a diverged member gets no actuation
-            flow.set_wall_velocity(ww, check=False)  # every controller is mean-free by construction
-            resense = opp_rows(rows) and 0 < cfg.opposition_every < cfg.steps_per_actuation
-            # the answer to the plane just sensed (a copy only when opposition re-sets it below)
-            ww0 = flow.ww.clone() if resense else flow.ww
-            if resense:
-                # opposition re-senses inside the interval; the other members hold their field
-                opp = torch.tensor(opp_rows(rows), device=device)
-                for sub in range(cfg.steps_per_actuation // cfg.opposition_every):
-                    if sub:
-                        # only the opposition rows are re-set (mean-free by construction): passing
-                        # the held rows through set_wall_velocity again would perturb them by round-off
-                        u2, w2 = (x[opp] for x in flow.detection_plane())
-                        w2 = controllers["opposition"].act(u2, w2)[0]
-                        flow.ww[opp] = torch.where(alive[opp, None, None], w2, 0.0)
-                    flow.advance(cfg.opposition_every)
-            else:
-                flow.advance(cfg.steps_per_actuation)
-            steps_done += cfg.steps_per_actuation * len(rows)
-            log = flow.pop_log()
-            alive &= flow.healthy
-            mask = win[it, rows_t] & alive
-            acc.add_interval(it, rows_t, mask, log, flow.stats)
-            acc.add_plane(rows_t, mask, u_d, w_d, ww0, a)
-            for j, k in snap_at.get(it, []):
-                if j in rows:
-                    b = rows.index(j)
-                    for i, f in enumerate((ww0[b], u_d[b], w_d[b])):
-                        acc.t["snaps"][j, k, i].copy_(f)
-            # the one host synchronisation of the interval: health and the running DR
-            dp = acc.t["dp"]
-            host = torch.cat([alive.double(), dp[:, 0] / dp[:, 1].clamp(min=1)]).cpu().numpy()
-            it += 1
-            ran += 1
-            for b, r in enumerate(rows):
-                if host[b] < 0.5 and cases[r].name not in died:
-                    t_bad = float(flow.bad_time[b])
-                    died[cases[r].name] = [it - 1, t_bad if math.isfinite(t_bad) else flow.t]
-                    bar.write(f"case {cases[r].name} diverged (NaN or CFL > {scfg.cfl_max}) during actuation "
-                              f"{it - 1} (t = {died[cases[r].name][1]:.3f}); it is no longer accumulated, the "
-                              "others go on")
-            if "noctrl" in died:
-                raise EvalError(f"the non-actuated reference diverged at t={died['noctrl'][1]:.2f}: no drag "
-                                "reduction can be measured (check the initial field, dt, the grid)")
-            bar.total = n_end_now()
+        while st.it < n_end(su, st):
+            actuate(su, st)
+            st.it += 1
+            st.ran += 1
+            dpm = check_health(su, st, bar)
+            bar.total = n_end(su, st)
             bar.update(1)
-            dpm = host[len(rows):]  # running window mean of dp/dx per case (0 before its window)
-            bar.set_postfix_str(f"t={flow.t:.1f} " + " ".join(
-                f"{c.name}={100 * (1 - dpm[j] / dpm[0]):.1f}%" for j, c in enumerate(cases)
-                if j and dpm[0] and dpm[j] and c.name not in died))
-            # members whose window has ended (or that diverged) leave the batch
-            gone = [b for b, r in enumerate(rows) if cases[r].name in died or it >= n_settle + cases[r].n_win]
-            if cfg.drop_finished and gone and len(gone) < len(rows) and it < n_end_now():
-                keep = [b for b in range(len(rows)) if b not in gone]
-                flow = shrink_batch(flow, keep, scfg, cfg.stats_every)  # the old batch (and its graph) is freed
-                if device.type == "cuda":
-                    torch.cuda.empty_cache()
-                rows = [rows[b] for b in keep]
-                alive = alive[keep]
-                rows_t, mixed = batch_objects(rows)
-            if it < n_end_now():
-                if cfg.save_every and it % cfg.save_every == 0:
-                    save_checkpoint(it)
-                if (cfg.stop_after and ran >= cfg.stop_after) or term:
-                    save_checkpoint(it)
+            bar.set_postfix_str(f"t={st.flow.t:.1f} " + " ".join(
+                f"{c.name}={100 * (1 - dpm[j] / dpm[0]):.1f}%" for j, c in enumerate(su.cases)
+                if j and dpm[0] and dpm[j] and c.name not in st.died))
+            drop_finished(su, st)
+            if st.it < n_end(su, st):
+                if cfg.save_every and st.it % cfg.save_every == 0:
+                    save_checkpoint(su, st, st.elapsed + time.time() - t_start)
+                if (cfg.stop_after and st.ran >= cfg.stop_after) or term:
+                    save_checkpoint(su, st, st.elapsed + time.time() - t_start)
                     stopped = True
                     break
     finally:
         bar.close()
         signal.signal(signal.SIGTERM, prev_handler)
-    if device.type == "cuda":
+    if su.device.type == "cuda":
         torch.cuda.synchronize()
-    wall = time.time() - t_start
+    st.wall = time.time() - t_start
     if stopped:
-        print(("terminated (SIGTERM): " if term else "") + f"stopped after {ran} actuations at t = {flow.t:.3f} "
-              f"({it}/{n_end_now()}); continue with python evaluate.py {resume_flags(cfg)} --resume")
-        return 0
-    if cfg.save_fields:
-        S.save_field(os.path.join(out_dir, "final_fields.h5"), flow,
-                     extra=dict(cases=json.dumps([cases[r].name for r in rows])))
+        print(("terminated (SIGTERM): " if term else "") + f"stopped after {st.ran} actuations at t = "
+              f"{st.flow.t:.3f} ({st.it}/{n_end(su, st)}); continue with python evaluate.py {resume_flags(cfg)} "
+              "--resume")
+    return stopped
 
-    # ---- results: per-case metrics over each case's own window, then the files analyze.py reads
-    ts = acc.t["ts"].cpu().numpy()
+
+def actuate(su: Setup, st: State):
+    """Actuation interval st.it: sense, set w_w, advance the batch, accumulate the window statistics."""
+    cfg, flow, rows = su.cfg, st.flow, st.rows
+    u_d, w_d = flow.detection_plane()
+    ww, a = st.mixed.act(u_d, w_d)
+    ww = torch.where(st.alive[:, None, None], ww, 0.0)  # a diverged member gets no actuation
+    flow.set_wall_velocity(ww, check=False)  # every controller is mean-free by construction
+    opp_rows = [b for b, r in enumerate(rows) if su.cases[r].name == "opposition"]
+    resense = opp_rows and 0 < cfg.opposition_every < cfg.steps_per_actuation
+    # the answer to the plane just sensed (a copy only when opposition re-sets it below)
+    ww0 = flow.ww.clone() if resense else flow.ww
+    if resense:
+        # opposition re-senses inside the interval; the other members hold their field
+        opp = torch.tensor(opp_rows, device=su.device)
+        for sub in range(cfg.steps_per_actuation // cfg.opposition_every):
+            if sub:
+                # only the opposition rows are re-set (mean-free by construction): passing
+                # the held rows through set_wall_velocity again would perturb them by round-off
+                u2, w2 = (x[opp] for x in flow.detection_plane())
+                w2 = st.controllers["opposition"].act(u2, w2)[0]
+                flow.ww[opp] = torch.where(st.alive[opp, None, None], w2, 0.0)
+            flow.advance(cfg.opposition_every)
+    else:
+        flow.advance(cfg.steps_per_actuation)
+    st.steps_done += cfg.steps_per_actuation * len(rows)
+    log = flow.pop_log()
+    st.alive &= flow.healthy
+    mask = st.win[st.it, st.rows_t] & st.alive
+    st.acc.add_interval(st.it, st.rows_t, mask, log, flow.stats)
+    st.acc.add_plane(st.rows_t, mask, u_d, w_d, ww0, a)
+    for j, k in st.snap_at.get(st.it, []):
+        if j in rows:
+            b = rows.index(j)
+            for i, f in enumerate((ww0[b], u_d[b], w_d[b])):
+                st.acc.t["snaps"][j, k, i].copy_(f)
+
+
+def check_health(su: Setup, st: State, bar):
+    """Records the members that diverged in the interval just run; returns each case's running mean dp/dx."""
+    # the one host synchronisation of the interval: health and the running DR
+    dp = st.acc.t["dp"]
+    host = torch.cat([st.alive.double(), dp[:, 0] / dp[:, 1].clamp(min=1)]).cpu().numpy()
+    for b, r in enumerate(st.rows):
+        name = su.cases[r].name
+        if host[b] < 0.5 and name not in st.died:
+            t_bad = float(st.flow.bad_time[b])
+            st.died[name] = [st.it - 1, t_bad if math.isfinite(t_bad) else st.flow.t]
+            bar.write(f"case {name} diverged (NaN or CFL > {su.scfg.cfl_max}) during actuation "
+                      f"{st.it - 1} (t = {st.died[name][1]:.3f}); it is no longer accumulated, the "
+                      "others go on")
+    if "noctrl" in st.died:
+        raise EvalError(f"the non-actuated reference diverged at t={st.died['noctrl'][1]:.2f}: no drag "
+                        "reduction can be measured (check the initial field, dt, the grid)")
+    return host[len(st.rows):]  # running window mean of dp/dx per case (0 before its window)
+
+
+def drop_finished(su: Setup, st: State):
+    """Members whose window has ended (or that diverged) leave the batch, so that they cost nothing."""
+    gone = [b for b, r in enumerate(st.rows)
+            if su.cases[r].name in st.died or st.it >= su.n_settle + su.cases[r].n_win]
+    if su.cfg.drop_finished and gone and len(gone) < len(st.rows) and st.it < n_end(su, st):
+        keep = [b for b in range(len(st.rows)) if b not in gone]
+        st.flow = shrink_batch(st.flow, keep, su.scfg, su.cfg.stats_every)  # the old batch (and its graph) is freed
+        if su.device.type == "cuda":
+            torch.cuda.empty_cache()
+        st.alive = st.alive[keep]
+        set_rows(su, st, [st.rows[b] for b in keep])
+
+
+def save_checkpoint(su: Setup, st: State, elapsed: float):
+    """checkpoint.pt: everything a --resume needs to go on to the same numbers."""
+    cases, rows = su.cases, st.rows
+    state = dict(version=1, config=dataclasses.asdict(su.cfg), it=st.it, t=st.flow.t, nstep=st.flow.nstep,
+                 rows=list(rows), u_tau_ref=st.u_tau_ref, died=st.died, elapsed=elapsed,
+                 cases=[dict(name=c.name, path=c.path, sha256=c.sha256) for c in cases],
+                 fields={k: v.detach().cpu().clone() for k, v in st.flow.state().items()},
+                 alive=st.alive.cpu(), acc=st.acc.state_dict(), rng=torch.get_rng_state(),
+                 controllers={cases[r].name: _cpu(st.controllers[cases[r].name].state_dict()) for r in rows})
+    S.atomic_write(os.path.join(su.out_dir, "checkpoint.pt"), lambda tmp: torch.save(state, tmp))
+
+
+def case_results(su: Setup, st: State):
+    """(results, stats files): each case's metrics over its own window, and its stats_<case>.h5 for analyze.py."""
+    ts = st.acc.t["ts"].cpu().numpy()
     results, files, ref = {}, [], None
-    for j, c in enumerate(cases):
-        if c.name in died:
-            results[c.name] = dict(label=c.label, status=f"diverged at t={died[c.name][1]:.2f}",
-                                   t_window=c.n_win * T_act, policy=S.project_path(c.path) or None)
+    for j, c in enumerate(su.cases):
+        if c.name in st.died:
+            results[c.name] = dict(label=c.label, status=f"diverged at t={st.died[c.name][1]:.2f}",
+                                   t_window=c.n_win * su.T_act, policy=S.project_path(c.path) or None)
             continue
-        x = ts[n_settle: n_settle + c.n_win, j]
-        if c.name == "noctrl":
-            ref = reference(x, T_act, cfg.block_min, scfg.lz)
-        results[c.name], attrs, data, gattrs = case_record(c, j, x, ref, acc, cfg, scfg, flow.grid, n_settle,
-                                                          T_act, u_tau_ref)
-        path = os.path.join(out_dir, f"stats_{c.name}.h5")
+        x = ts[su.n_settle: su.n_settle + c.n_win, j]
+        if c.name == "noctrl":  # first in the batch: the reference of every later case
+            ref = reference(x, su.T_act, su.cfg.block_min, su.scfg.lz)
+        results[c.name], attrs, data, gattrs = case_record(c, j, x, ref, st.acc, su.cfg, su.scfg, st.flow.grid,
+                                                          su.n_settle, su.T_act, st.u_tau_ref)
+        path = os.path.join(su.out_dir, f"stats_{c.name}.h5")
         write_stats_h5(path, attrs, data, gattrs)
         files.append(os.path.basename(path))
-    elapsed += wall
+    return results, files
+
+
+def write_summary(su: Setup, st: State, results: dict, files: list):
+    """summary.json and tab_dr.md (printed too): settings, schedule, timing and the per-case results."""
+    cfg, scfg, out_dir, device, wall = su.cfg, su.scfg, su.out_dir, su.device, st.wall
     config = dataclasses.asdict(cfg)  # paths as the project's or as run names, never a machine's
     config.update(init=S.project_path(cfg.init), runs_dir=S.project_path(cfg.runs_dir),
                   gru_marl=S.project_path(cfg.gru_marl),
@@ -1015,12 +1106,12 @@ def run(cfg: Config) -> int:
                                                      (item.partition("=") for item in cfg.policy)])
     summary = dict(
         config=config, run=S.project_path(out_dir), preset=cfg.preset, grid=[scfg.nx, scfg.ny, scfg.nz],
-        det_index=scfg.det_index, dt=scfg.dt, actuation_interval=T_act, t_settle=n_settle * T_act,
+        det_index=scfg.det_index, dt=scfg.dt, actuation_interval=su.T_act, t_settle=su.n_settle * su.T_act,
         device=str(device), device_name=torch.cuda.get_device_name() if device.type == "cuda" else "cpu",
-        dtype=str(dtype)[6:], torch=torch.__version__, git_commit=S.git_commit(),
-        wall_seconds=elapsed, wall_seconds_this_invocation=wall,
-        ms_per_actuation=1e3 * wall / max(ran, 1), ms_per_step_per_member=1e3 * wall / max(steps_done, 1),
-        u_tau_ref=u_tau_ref, cases=results, files=files + ["tab_dr.md"],
+        dtype=str(su.dtype)[6:], torch=torch.__version__, git_commit=S.git_commit(),
+        wall_seconds=st.elapsed + wall, wall_seconds_this_invocation=wall,
+        ms_per_actuation=1e3 * wall / max(st.ran, 1), ms_per_step_per_member=1e3 * wall / max(st.steps_done, 1),
+        u_tau_ref=st.u_tau_ref, cases=results, files=files + ["tab_dr.md"],
         notes=dict(
             dr_se=f"block standard error, blocks >= {cfg.block_min:g} t.u. and >= the Lee et al. (2011) plateau "
                   "level; noctrl uncertainty propagated assuming independent windows; dr_se_case_only "
@@ -1034,16 +1125,11 @@ def run(cfg: Config) -> int:
             samples="scalars: per-step values averaged over each actuation interval; detection-plane "
                     "statistics: one plane per interval, at sensing"))
     S.write_json(os.path.join(out_dir, "summary.json"), summary)
-    table = markdown_tables(results, cases, cfg)
+    table = markdown_tables(results, su.cases, cfg)
     S.write_text(os.path.join(out_dir, "tab_dr.md"), table)
     print(table)
     print(f"wrote {', '.join(files)}, summary.json, tab_dr.md to {out_dir} "
-          f"({wall:.1f} s, {1e3 * wall / max(ran, 1):.1f} ms per actuation)")
-    for name in died:
-        print(f"note: case {name} diverged at t={died[name][1]:.2f}; it has no stats file")
-    if os.path.exists(os.path.join(out_dir, "checkpoint.pt")):  # the run is complete: nothing to resume
-        os.remove(os.path.join(out_dir, "checkpoint.pt"))
-    return 0
+          f"({wall:.1f} s, {1e3 * wall / max(st.ran, 1):.1f} ms per actuation)")
 
 
 def resume_flags(cfg: Config) -> str:
