@@ -898,6 +898,102 @@ def setup(argv):
     return args, cfg, device, ckpt
 
 
+def set_up_envs(args, cfg, device, dtype):
+    """(flow, bank, bank path, compile seconds): B flows in one batch, compiled and captured on CUDA
+    (timed), and the bank of initial fields (spun up first when there is none)."""
+    flow = S.Channel(cfg, batch=args.envs, device=device, dtype=dtype)
+    compile_s = None
+    if device.type == "cuda":   # compile and capture now, timed (every use of the flow starts with a reset)
+        t0 = time.perf_counter()
+        flow.advance(1)
+        flow.pop_log()
+        torch.cuda.synchronize()
+        compile_s = time.perf_counter() - t0
+        print(f"solver compile + graph capture + first step: {compile_s:.1f} s")
+    bpath = bank_path(args)
+    if not os.path.isfile(bpath):
+        spin_up_bank(flow, args, bpath)
+    bank = load_bank(bpath, cfg, device, dtype)
+    print(f"bank {bpath}: {bank['u'].shape[0]} member(s) for {args.envs} envs, each episode start rolled by a random "
+          "whole number of cells in x and y")
+    return flow, bank, bpath, compile_s
+
+
+def restore(args, ckpt, learner, buffer, rng, sha, bpath, buf_path, device) -> dict:
+    """The run's state from a checkpoint: learner, RNG, counters, and the replay buffer where this
+    machine still has it (else the refill, logged as a flush)."""
+    learner.load_state_dict(ckpt["learner"])
+    state = ckpt["state"]
+    set_rng_state(ckpt["rng"], rng)
+    if state["bank_sha256"] != sha:
+        raise ConfigError(f"bank {bpath} is not the one this run started from (sha256 {sha[:12]} != "
+                          f"{state['bank_sha256'][:12]})")
+    stamp = buffer_stamp(args, state)
+    if load_buffer(buf_path, buffer, stamp, device):
+        how = f"its replay buffer from {buf_path} ({buffer.size} windows)"
+    elif flush_due(args, state["episode"]):
+        how = "at a flush boundary of its schedule (empty buffer)"
+    else:   # a fresh machine: the refill is the flush that the uninterrupted run did not make
+        how = "without its replay buffer: refilled from here (logged as a flush)"
+        state["history"].append(dict(kind="flush", episode=state["episode"], reason="resumed without buffer",
+                                     env_actuations=state["env_actuations"]))
+    print(f"resumed at episode {state['episode']} ({state['updates']} updates, "
+          f"{state['env_actuations']:,} env-actuations) {how}")
+    return state
+
+
+def write_summary(args, cfg, device, state, ev, stopped, dpdx0, bpath, sha, train_wall, setup_s, compile_s,
+                  run_dir) -> dict:
+    """summary.json: what the run has done over all its invocations, and this invocation's times."""
+    B, E, tu = args.envs, args.episode_actuations, args.steps_per_actuation * cfg.dt
+    tr = [h for h in state["history"] if h["kind"] == "train"]
+    tot = lambda k: sum(h[k] for h in tr)
+    summary = dict(
+        run=args.run_name, preset=args.preset, device=str(device),
+        device_name=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        torch=torch.__version__, grid=[cfg.nx, cfg.ny, cfg.nz], patches=[cfg.ny // 4, cfg.nx // 4], envs=B,
+        episodes=state["episode"], episodes_planned=args.episodes, complete=not stopped,
+        env_actuations=state["env_actuations"], time_units=state["env_actuations"] * tu, updates=state["updates"],
+        dpdx0=dpdx0, bank=os.path.basename(bpath), bank_sha256=sha,
+        final_eval_dr=ev["dr"] if ev else None, final_eval_net_saving=ev["net_saving"] if ev else None,
+        best_eval_dr=state["best_eval_dr"] if math.isfinite(state["best_eval_dr"]) else None,
+        last_train_dr=tr[-1]["dr"] if tr else None, wall_s_this_invocation=train_wall,
+        setup_s_this_invocation=setup_s, compile_s_this_invocation=compile_s,
+        wall_s_all_invocations=tot("wall_s") + sum(h["wall_s"] for h in state["history"] if h["kind"] == "eval"),
+        env_steps_per_s=tot("wall_s") and B * E * args.steps_per_actuation * len(tr) / tot("wall_s"),
+        actuations_per_s=tot("wall_s") and B * E * len(tr) / tot("wall_s"),
+        env_only_steps_per_s=tot("env_s") and B * E * args.steps_per_actuation * len(tr) / tot("env_s"),
+        ms_per_update=1e3 * tot("update_s") / max(1, state["updates"]), args=asdict(args))
+    S.write_json(os.path.join(run_dir, "summary.json"), summary)
+    return summary
+
+
+def experience_line(args, cfg) -> str:
+    """The run's planned experience and replay ratio, in one line."""
+    B, E = args.envs, args.episode_actuations
+    n_act = args.episodes * B * E
+    tu = args.steps_per_actuation * cfg.dt
+    return (f"experience: {args.episodes} episodes x {B} envs x {E} actuations = {n_act:,} env-actuations = "
+            f"{n_act * tu:,.0f} time units ({E * tu:.1f} per episode, {n_act * args.steps_per_actuation:,} "
+            f"env solver steps); {args.updates_per_env_actuation * B:g} updates per batch actuation, each of "
+            f"{args.batch_size} x {args.seq_len} rows: replay ratio "
+            f"{args.updates_per_env_actuation * args.batch_size * args.seq_len:.1f}")
+
+
+def train_entry(args, ep, state, m, noise, buffer, wall) -> dict:
+    """The log line of a training episode: its return, DR, losses, counters and speeds."""
+    B, E = args.envs, args.episode_actuations
+    return dict(kind="train", episode=ep + 1, env_actuations=state["env_actuations"],
+                **{"return": m["ret"]}, dr=m["dr"], net_saving=m["net_saving"], noise=noise,
+                random_actuations=m["random"], updates=state["updates"], buffer=buffer.size,
+                unstable=m["unstable"],
+                **{k: m[k] for k in ("critic_loss", "q", "actor_loss", "q_pi", "temporal", "spatial",
+                                     "mean", "energy") if k in m},
+                wall_s=wall, env_s=m["t_env"], update_s=m["t_upd"],
+                env_steps_per_s=B * E * args.steps_per_actuation / wall, actuations_per_s=B * E / wall,
+                ms_per_update=1e3 * m["t_upd"] / max(1, m["n_updates"]))
+
+
 def train(args, cfg, device, ckpt):
     from tqdm import tqdm
     if args.threads > 0:
@@ -912,22 +1008,7 @@ def train(args, cfg, device, ckpt):
     print(f"run {run_dir}: preset {args.preset}, grid {cfg.nx}x{cfg.ny}x{cfg.nz}, {cfg.ny // 4}x{cfg.nx // 4} "
           f"patches, {B} envs, device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
 
-    # --- environments: the bank of initial fields and B flows in one batch ---
-    flow = S.Channel(cfg, batch=B, device=device, dtype=dtype)
-    compile_s = None
-    if device.type == "cuda":   # compile and capture now, timed (every use of the flow starts with a reset)
-        t0 = time.perf_counter()
-        flow.advance(1)
-        flow.pop_log()
-        torch.cuda.synchronize()
-        compile_s = time.perf_counter() - t0
-        print(f"solver compile + graph capture + first step: {compile_s:.1f} s")
-    bpath = bank_path(args)
-    if not os.path.isfile(bpath):
-        spin_up_bank(flow, args, bpath)
-    bank = load_bank(bpath, cfg, device, dtype)
-    print(f"bank {bpath}: {bank['u'].shape[0]} member(s) for {B} envs, each episode start rolled by a random "
-          "whole number of cells in x and y")
+    flow, bank, bpath, compile_s = set_up_envs(args, cfg, device, dtype)
 
     # --- learner, buffer, controller; state that a checkpoint carries ---
     learner = Learner(args, grid, device, dtype)
@@ -938,23 +1019,7 @@ def train(args, cfg, device, ckpt):
     state = dict(episode=0, updates=0, credit=0.0, env_actuations=0, dpdx0=args.dpdx0, best_eval_dr=-math.inf,
                  bank_sha256=sha, history=[])
     if ckpt:
-        learner.load_state_dict(ckpt["learner"])
-        state = ckpt["state"]
-        set_rng_state(ckpt["rng"], rng)
-        if state["bank_sha256"] != sha:
-            raise ConfigError(f"bank {bpath} is not the one this run started from (sha256 {sha[:12]} != "
-                              f"{state['bank_sha256'][:12]})")
-        stamp = buffer_stamp(args, state)
-        if load_buffer(buf_path, buffer, stamp, device):
-            how = f"its replay buffer from {buf_path} ({buffer.size} windows)"
-        elif flush_due(args, state["episode"]):
-            how = "at a flush boundary of its schedule (empty buffer)"
-        else:   # a fresh machine: the refill is the flush that the uninterrupted run did not make
-            how = "without its replay buffer: refilled from here (logged as a flush)"
-            state["history"].append(dict(kind="flush", episode=state["episode"], reason="resumed without buffer",
-                                         env_actuations=state["env_actuations"]))
-        print(f"resumed at episode {state['episode']} ({state['updates']} updates, "
-              f"{state['env_actuations']:,} env-actuations) {how}")
+        state = restore(args, ckpt, learner, buffer, rng, sha, bpath, buf_path, device)
     elif state["dpdx0"] == 0:
         state["dpdx0"] = measure_dpdx0(flow, bank, rng, args)
     dpdx0 = state["dpdx0"]
@@ -962,13 +1027,7 @@ def train(args, cfg, device, ckpt):
     with open(log_path, "w") as f:   # the log is the checkpoint's history: a killed run's tail goes
         f.writelines(json.dumps(h) + "\n" for h in state["history"])
 
-    n_act = args.episodes * B * E
-    tu = args.steps_per_actuation * cfg.dt
-    print(f"experience: {args.episodes} episodes x {B} envs x {E} actuations = {n_act:,} env-actuations = "
-          f"{n_act * tu:,.0f} time units ({E * tu:.1f} per episode, {n_act * args.steps_per_actuation:,} "
-          f"env solver steps); {args.updates_per_env_actuation * B:g} updates per batch actuation, each of "
-          f"{args.batch_size} x {args.seq_len} rows: replay ratio "
-          f"{args.updates_per_env_actuation * args.batch_size * args.seq_len:.1f}")
+    print(experience_line(args, cfg))
 
     def log(entry):
         state["history"].append(entry)
@@ -1019,15 +1078,7 @@ def train(args, cfg, device, ckpt):
         wall = time.perf_counter() - t0
         est, done_here = wall, done_here + 1
         state["episode"] = ep + 1
-        entry = dict(kind="train", episode=ep + 1, env_actuations=state["env_actuations"],
-                     **{"return": m["ret"]}, dr=m["dr"], net_saving=m["net_saving"], noise=noise,
-                     random_actuations=m["random"], updates=state["updates"], buffer=buffer.size,
-                     unstable=m["unstable"],
-                     **{k: m[k] for k in ("critic_loss", "q", "actor_loss", "q_pi", "temporal", "spatial",
-                                          "mean", "energy") if k in m},
-                     wall_s=wall, env_s=m["t_env"], update_s=m["t_upd"],
-                     env_steps_per_s=B * E * args.steps_per_actuation / wall, actuations_per_s=B * E / wall,
-                     ms_per_update=1e3 * m["t_upd"] / max(1, m["n_updates"]))
+        entry = train_entry(args, ep, state, m, noise, buffer, wall)
         log(entry)
         bar.set_postfix(ep=ep + 1, dr=f"{m['dr']:.3f}", noise=f"{noise:.3f}",
                         sps=f"{entry['env_steps_per_s']:.0f}", upd=state["updates"])
@@ -1048,28 +1099,10 @@ def train(args, cfg, device, ckpt):
     if not stopped:
         ev = evaluate(state["episode"])
         plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
-    last = [h for h in state["history"] if h["kind"] == "train"]
     save_policy(os.path.join(run_dir, "policy.pt"), ev["dr"] if ev else None, ev["net_saving"] if ev else None,
                 not stopped)
-    tr = [h for h in state["history"] if h["kind"] == "train"]
-    tot = lambda k: sum(h[k] for h in tr)
-    summary = dict(
-        run=args.run_name, preset=args.preset, device=str(device),
-        device_name=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-        torch=torch.__version__, grid=[cfg.nx, cfg.ny, cfg.nz], patches=[cfg.ny // 4, cfg.nx // 4], envs=B,
-        episodes=state["episode"], episodes_planned=args.episodes, complete=not stopped,
-        env_actuations=state["env_actuations"], time_units=state["env_actuations"] * tu, updates=state["updates"],
-        dpdx0=dpdx0, bank=os.path.basename(bpath), bank_sha256=sha,
-        final_eval_dr=ev["dr"] if ev else None, final_eval_net_saving=ev["net_saving"] if ev else None,
-        best_eval_dr=state["best_eval_dr"] if math.isfinite(state["best_eval_dr"]) else None,
-        last_train_dr=last[-1]["dr"] if last else None, wall_s_this_invocation=train_wall,
-        setup_s_this_invocation=setup_s, compile_s_this_invocation=compile_s,
-        wall_s_all_invocations=tot("wall_s") + sum(h["wall_s"] for h in state["history"] if h["kind"] == "eval"),
-        env_steps_per_s=tot("wall_s") and B * E * args.steps_per_actuation * len(tr) / tot("wall_s"),
-        actuations_per_s=tot("wall_s") and B * E * len(tr) / tot("wall_s"),
-        env_only_steps_per_s=tot("env_s") and B * E * args.steps_per_actuation * len(tr) / tot("env_s"),
-        ms_per_update=1e3 * tot("update_s") / max(1, state["updates"]), args=asdict(args))
-    S.write_json(os.path.join(run_dir, "summary.json"), summary)
+    summary = write_summary(args, cfg, device, state, ev, stopped, dpdx0, bpath, sha, train_wall, setup_s,
+                            compile_s, run_dir)
     speed = (f"{summary['env_steps_per_s']:.0f} env-steps/s = {summary['actuations_per_s']:.1f} env-actuations/s "
              f"overall ({summary['env_only_steps_per_s']:.0f} env-steps/s in the solver + policy alone), "
              f"{summary['ms_per_update']:.1f} ms per update")
@@ -1081,7 +1114,6 @@ def train(args, cfg, device, ckpt):
         print(f"done: eval DR {ev['dr']:.4f}, net saving {ev['net_saving']:.4f}; {speed}; policy in "
               f"{run_dir}/policy.pt")
     return 0
-
 
 def main(argv=None):
     global T_START
