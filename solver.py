@@ -48,7 +48,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
-from torch._higher_order_ops.associative_scan import associative_scan
 
 # cuBLAS workspaces of 8 x 16 KiB instead of PyTorch's 32 MiB (Hopper) per handle: 5 B/pt less on
 # the paper grid at B = 1 in fp32, at the same speed there and on the mfu batch (H100). The
@@ -114,16 +113,14 @@ class Config:
                                 # (VALIDATION.md); with explicit z-diffusion the two agree to round-off
     det_index: int = 20         # detection plane, CaNS 1-based index k: u at zc[k-1], w at zf[k]
     implicit_z: bool = True     # Crank-Nicolson wall-normal diffusion (paper's build); False = explicit
-    poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
-                                # (loop over z), 'sweep' (that loop unrolled, fused by the compiler)
-                                # or 'scan' (Thomas as associative scans; compiled on CUDA);
-                                # 'auto' = sweep when compiled on the CPU, else eig (the fastest measured:
-                                # on the H100 the sweep costs 1.2 ms/step more, paper fp32)
+    poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul) or 'sweep' (the
+                                # Thomas solve per wavenumber pair, unrolled over z and fused by the compiler
+                                # when the solver is compiled, else a loop); 'auto' = sweep when compiled on
+                                # the CPU, else eig (the fastest measured, BENCHMARKS.md)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
-                                # (matmul), 'block' (the truncated inverse as a block-tridiagonal batched
-                                # matmul over overlapping z-windows), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
-                                # loop unrolled, fused by the compiler); 'auto' = the fastest measured:
-                                # band for compiled CPU runs, sweep for compiled float32 CUDA runs, else dense
+                                # (matmul) or 'sweep' (the Thomas loop unrolled, fused by the compiler);
+                                # 'auto' = the fastest measured: band for compiled CPU runs, sweep for
+                                # compiled float32 CUDA runs, else dense
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
@@ -158,8 +155,8 @@ class Config:
             raise SolverError("lengths, re_b and dt must be positive")
         if not 1 <= self.det_index <= self.nz - 1:
             raise SolverError(f"det_index={self.det_index} outside 1..{self.nz - 1}")
-        if self.poisson not in ("auto", "eig", "thomas", "scan", "sweep"):
-            raise SolverError(f"poisson='{self.poisson}': choose 'auto', 'eig', 'thomas', 'scan' or 'sweep'")
+        if self.poisson not in ("auto", "eig", "sweep"):
+            raise SolverError(f"poisson='{self.poisson}': choose 'auto', 'eig' or 'sweep'")
         if self.gr < 0:
             raise SolverError("gr must be >= 0")
         if self.zf is not None:
@@ -168,8 +165,8 @@ class Config:
             check_faces(self.zf, self.nz, self.lz, "zf")
         if self.forcing not in ("exact", "cans"):
             raise SolverError(f"forcing='{self.forcing}': choose 'exact' or 'cans'")
-        if self.cn_solve not in ("auto", "band", "block", "dense", "scan", "sweep"):
-            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'block', 'dense', 'scan' or 'sweep'")
+        if self.cn_solve not in ("auto", "band", "dense", "sweep"):
+            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'dense' or 'sweep'")
         if self.flow_chunk < 0:
             raise SolverError(f"flow_chunk={self.flow_chunk}: must be >= 1 (or 0 = auto)")
 
@@ -504,37 +501,6 @@ def apply_band(C, a):
     return out
 
 
-def block_size(n: int, b: int) -> int | None:
-    """Smallest divisor s of n with b <= s <= n/3: z-blocks of s planes, each of whose rows
-    reaches at most b planes, see only their own and the two neighbouring blocks."""
-    return next((s for s in range(max(b, 1), n // 3 + 1) if n % s == 0), None)
-
-
-def block_matrix(M: np.ndarray, s: int):
-    """M (band-truncated, half-bandwidth <= s) in z-blocks of s rows: the first and last
-    blocks against their 2s-plane windows, (s, 2s) each, and the interior blocks i = 1..n/s-2
-    against the 3s planes of blocks i-1, i, i+1, (n/s - 2, s, 3s)."""
-    n = M.shape[0]
-    mid = np.stack([M[i * s:(i + 1) * s, (i - 1) * s:(i + 2) * s] for i in range(1, n // s - 1)])
-    return M[:s, :2 * s], mid, M[n - s:, n - 2 * s:]
-
-
-def zmatmul_block(Mb, a, out=None):
-    """M a along z, M as block_matrix's (first, interior, last) blocks: per flow one batched
-    GEMM over the interior's overlapping 3s-plane windows of a (a strided view, no copy) and
-    two small GEMMs for the end blocks; 3s/n of the dense GEMM's work. out: as zmatmul's."""
-    first, mid, last = Mb
-    out = torch.empty_like(a) if out is None else out
-    s, nb = first.shape[0], mid.shape[0]
-    n, N = a.shape[1], a.shape[2] * a.shape[3]
-    for f in range(a.shape[0]):
-        af, of = a[f].view(n, N), out[f].view(n, N)
-        torch.mm(first, af[:2 * s], out=of[:s])
-        torch.bmm(mid, af.as_strided((nb, 3 * s, N), (s * N, N, 1)), out=of[s:n - s].view(nb, s, N))
-        torch.mm(last, af[n - 2 * s:], out=of[n - s:])
-    return out
-
-
 def thomas_sweeps(lo, di, up):
     """LU of a tridiagonal system along axis 0 (lo[0] and up[-1] unused; trailing axes are
     independent systems): returns (den, cp) of the Thomas sweeps
@@ -554,23 +520,6 @@ def thomas_factors(T: np.ndarray):
     return lo, cp, 1.0 / den
 
 
-def thomas_coefficients(T: np.ndarray):
-    """The Thomas sweeps of a tridiagonal T as two linear recurrences: forward
-    y_k = a_k y_k-1 + b_k r_k, backward x_k = c_k x_k+1 + y_k. Returns (a, b, c)."""
-    lo, cp, deni = thomas_factors(T)
-    return -lo * deni, deni, -cp
-
-
-def tri_scan(r, a, b, c, mode: str):
-    """Solve T x = r along z (dim 1) from T's thomas_coefficients (broadcastable against r:
-    (Nz, 1, 1) for the CN operators, per wavenumber for the Poisson), as two associative
-    scans (one pass each)."""
-    shape = r.shape
-    _, y = associative_scan(_linrec, (a.expand(shape), b * r), dim=1, combine_mode=mode)
-    _, x = associative_scan(_linrec, (c.expand(shape), y), dim=1, reverse=True, combine_mode=mode)
-    return x
-
-
 def tri_sweep(r, lo, cp, deni, scale=None):
     """The Thomas solve along z (dim 1) written out plane by plane,
     y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - cp_k x_k+1 (lo: the lower diagonal; deni:
@@ -584,61 +533,34 @@ def tri_sweep(r, lo, cp, deni, scale=None):
     in float32 they would cost 1e-5 relative error at the low wavenumbers.) scale: returns
     scale * x, applied in the back-substitution (a free multiply in registers; the Poisson
     folds the inverse FFT's 1/N into it instead of a pass of its own)."""
-    return torch.stack(_back_planes(_forward_planes(r, lo, deni), cp, scale), dim=1)
-
-
-def _forward_planes(r, lo, deni):
+    n = r.shape[1]
     y = [r[:, 0] * deni[0]]
-    for k in range(1, r.shape[1]):
+    for k in range(1, n):
         y.append((r[:, k] - lo[k] * y[k - 1]) * deni[k])
-    return y
-
-
-def _back_planes(y, cp, scale):
-    n = len(y)
     sc = (lambda a: a) if scale is None else (lambda a: a * scale)
     x = [None] * n
     x[n - 1] = sc(y[n - 1])
     for k in range(n - 2, -1, -1):
         x[k] = sc(y[k]) - cp[k] * x[k + 1]
-    return x
+    return torch.stack(x, dim=1)
 
 
-def tri_forward(r, lo, deni):
-    """tri_sweep's forward elimination alone: y (B, Nz, ...)."""
-    return torch.stack(_forward_planes(r, lo, deni), dim=1)
-
-
-def tri_back(y, cp, scale=None):
-    """tri_sweep's back-substitution alone, from tri_forward's y."""
-    return torch.stack(_back_planes(y.unbind(1), cp, scale), dim=1)
-
-
-def compiled_sweep(options, scale=None, passes: int | None = None):
-    """tri_sweep compiled: one kernel (passes=1: y stays in registers, Nz values per column,
-    so the launch configuration decides whether they spill), or two (passes=2: forward and
-    back-substitution each carry one value per column, at the price of writing and reading y:
-    twice the traffic, no spills). None: the module switch SWEEP_PASSES."""
-    passes = SWEEP_PASSES if passes is None else passes
-    comp = functools.partial(torch.compile, dynamic=False, options=options or None)
-    if passes == 1:
-        return comp(functools.partial(tri_sweep, scale=scale))
-    if passes != 2:
-        raise SolverError(f"SWEEP_PASSES={passes}: choose 1 or 2")
-    fwd, back = comp(tri_forward), comp(functools.partial(tri_back, scale=scale))
-    return lambda r, lo, cp, deni: back(fwd(r, lo, deni), cp)
+def compiled_sweep(options, scale=None):
+    """tri_sweep compiled into one kernel: y stays in registers, Nz values per column, so the
+    launch configuration decides whether they spill (sweep_options)."""
+    return torch.compile(functools.partial(tri_sweep, scale=scale), dynamic=False, options=options or None)
 
 
 def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool,
-                 plane_sum: bool = True, in_place: bool = False):
+                 in_place: bool = False):
     """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
     function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
     ruo, rvo, rwo: the previous substep's right-hand sides (not read in the first substep,
     rho = 0). in_place: overwrite them with this substep's (one set of RHS buffers lives
     instead of an old and a new set, 12 B/pt in float32; on the H100 it measured faster on the
     paper grid, where it is on by default, and slower on the mfu batch: RHS_IN_PLACE).
-    Returns (us, vs, ws, float64 plane sums of u* before the z-solve or None when plane_sum is
-    False (the caller then sums u* in a pass of its own), the new RHS or None when in place)."""
+    Returns (us, vs, ws, float64 plane sums of u* before the z-solve, the new RHS or None when
+    in place)."""
     ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
     ro = (0.0, 0.0, 0.0) if first else (ruo, rvo, rwo)
     us, vs, ws = predictor(u, v, w, p, ru, rv, rw, *ro, du, dv, dw, c, f1, f2, f12, half)
@@ -649,15 +571,11 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
         rwo.copy_(rw)
         rhs = None
     # for U_b, float64 accumulation
-    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64) if plane_sum else None
-    if cn is not None and cn[0] == "band":
+    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)
+    if cn is not None:                                   # ("band", Cu, Cw, g_w)
         _, Cu, Cw, gw = cn
         us, vs = apply_band(Cu, us), apply_band(Cu, vs)
         ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
-    elif cn is not None:                                 # ("scan", u coefficients, w coefficients, g_w, mode)
-        _, su, sw, gw, mode = cn
-        us, vs = tri_scan(us, *su, mode=mode), tri_scan(vs, *su, mode=mode)
-        ws = tri_scan(ws, *sw, mode=mode) + gw * ww.unsqueeze(1)
     return us, vs, ws, us_sum, rhs
 
 
@@ -707,22 +625,12 @@ def max_speed(u, v, w, c):
     return (u.abs() * c["dxi"] + v.abs() * c["dyi"] + w.abs() * c["dzci"]).amax(dim=(1, 2, 3))
 
 
-def _linrec(x, y):
-    """Composition of the affine maps s -> a s + b (x first): associative."""
-    return x[0] * y[0], x[1] * y[0] + y[1]
-
-
 def zmatmul(M, a, out=None):
     """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
     (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a contiguous
     buffer of a's shape to write into, other than a."""
     B, n = a.shape[0], a.shape[1]
     a2 = a.reshape(B, n, -1)
-    if B > 1 and ZMATMUL_PER_FLOW:                      # B launches of the B = 1 GEMM
-        o = torch.empty_like(a2) if out is None else out.view(B, n, -1)
-        for b in range(B):
-            torch.mm(M, a2[b], out=o[b])
-        return o.view_as(a) if out is None else out
     if B == 1:
         r = torch.mm(M, a2[0], out=None if out is None else out.view(n, -1))
     else:
@@ -744,17 +652,14 @@ class Poisson:
 
     'eig': D_zz = V diag(lam) V^-1 (from the symmetric form D^1/2 L D^-1/2), applied as
     two dense (Nz x Nz) matmuls in physical space around an FFT + pointwise division.
-    'thomas': tridiagonal solve per wavenumber pair, a loop over z (tri_sweep, eager: the
-    reference path).
-    'scan': the same Thomas sweeps written as two linear recurrences (y_k = a_k y_k-1 + b_k)
-    and evaluated by a parallel associative scan, which torch.compile turns into one
-    memory-bound kernel per sweep on the GPU (eager elsewhere).
-    'sweep': the same loop compiled when the solver is: one memory-bound kernel over the
-    wavenumber pairs, a thread per column."""
+    'sweep': the tridiagonal (Thomas) solve per wavenumber pair, tri_sweep: compiled, one
+    memory-bound kernel over the wavenumber pairs, a thread per column; eager, a loop over z."""
 
-    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False, options=None,
+    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False,
                  on_the_fly: bool | None = None):
         cfg = grid.cfg
+        if method not in ("eig", "sweep"):
+            raise SolverError(f"Poisson method '{method}': choose 'eig' or 'sweep'")
         self.method, self.nx, self.ny, self.nz = method, cfg.nx, cfg.ny, cfg.nz
         kx = np.arange(cfg.nx // 2 + 1)
         ky = np.fft.fftfreq(cfg.ny, 1.0 / cfg.ny)
@@ -806,19 +711,11 @@ class Poisson:
             deni = 1.0 / den
             deni[0, 0, 0] = 0.0                         # the pinned row: phi[0] of the (0,0) mode = 0
             # coefficients per wavenumber pair, (..., 1) so they broadcast over the real/imaginary
-            # pair of the spectrum's real view; one z-solve function for the three methods
-            sb = t(deni)[..., None]
+            # pair of the spectrum's real view
             scale = 1.0 / (cfg.nx * cfg.ny)             # the inverse FFT's 1/N, folded into the z-solve
-            if method == "scan":
-                pointwise = compiled and torch.device(device).type == "cuda"
-                fn = functools.partial(tri_scan, mode="pointwise" if pointwise else "generic")
-                self._zsolve = torch.compile(fn, dynamic=False) if pointwise else fn
-                self._zargs = (t(-deni * lo3)[..., None], t(deni * scale)[..., None], t(-cp)[..., None])
-            else:                                       # 'thomas': the loop, eager; 'sweep': compiled
-                self._zsolve = compiled_sweep(options, scale) if compiled and method == "sweep" else \
-                    functools.partial(tri_sweep, scale=scale)
-                z4 = lambda a: t(a).view(-1, 1, 1, 1)
-                self._zargs = (z4(lo), t(cp)[..., None], sb)
+            self._zsolve = compiled_sweep(sweep_options(n), scale) if compiled else \
+                functools.partial(tri_sweep, scale=scale)
+            self._zargs = (t(lo).view(-1, 1, 1, 1), t(cp)[..., None], t(deni)[..., None])
 
     def solve(self, f, overwrite: bool = False, scratch=None):
         """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
@@ -857,15 +754,6 @@ class Poisson:
 # ----------------------------------------------------------------------------------
 # The channel: state, time stepping, flow-rate forcing, sensing, energy terms
 # ----------------------------------------------------------------------------------
-# inductor options for the solver's compiled passes (benchmarks/solver_bench.py tries some,
-# e.g. a larger max_fusion_size so the predictor becomes one kernel; empty = defaults)
-COMPILE_OPTIONS: dict = {}
-SWEEP_OPTIONS: dict = {}        # extra options for the compiled Thomas sweeps only (e.g. launch tuning)
-# the predictor's float64 plane sums of u*: inside its kernel (True), or a pass of their own that
-# reads u* once more (False), which leaves the predictor a pointwise kernel, free of a reduction's
-# launch shape (benchmarks/solver_bench.py's 'psum' variants; untimed). The band and scan CN
-# solve inside the predictor, so they always sum there.
-FUSED_PLANE_SUM: bool = True
 # A flow of at least this many grid points fills the H100 on its own (the paper grid, 6.6 M): the
 # step's auto choices below differ for such flows on CUDA (H100 measurements, BENCHMARKS.md)
 BIG_FLOW_POINTS: int = 2 ** 22
@@ -875,13 +763,6 @@ BIG_FLOW_POINTS: int = 2 ** 22
 # (mfu fp32 B=128 with both: 18.049 against 15.550 ms/step; RHS_IN_PLACE alone 16.210 against
 # 15.556, INV_ON_THE_FLY alone 15.499, within noise of the default, so left as it is)
 RHS_IN_PLACE: bool | None = None
-# the dense CN GEMMs write u* into the state's u, v, w (dead until the correction rewrites them)
-# instead of new buffers: 3 fields fewer live through the Poisson phase (untimed on the GPU)
-CN_IN_STATE: bool = True
-# the compiled Thomas sweeps (CN and Poisson) as one kernel (1) or as forward + back-substitution
-# kernels (2: no register pressure, twice the traffic; the 'sweep2' bench variants: H100, paper
-# fp32 B=1, 1.968 ms/step against 1.856 for one kernel)
-SWEEP_PASSES: int = 1
 # the eig Poisson's 1/(lam_k + lxy) computed in its (compiled) division kernel instead of read from
 # a stored spectrum-sized array: 2 B/pt less in float32. None = auto: as RHS_IN_PLACE (timed together
 # with it on the paper grid, alone on the mfu: see RHS_IN_PLACE)
@@ -891,11 +772,6 @@ INV_ON_THE_FLY: bool | None = None
 # None = auto: on for big flows on CUDA (H100: paper fp32 B=1 1.939 ms/step and 59.2
 # B/pt against 1.935 and 60.2 off, one call), off elsewhere (small fields are not padded so)
 FIELD_ARENA: bool | None = None
-# zmatmul with B > 1 flows as B GEMMs of one flow each instead of one batched GEMM: a candidate
-# for the per-flow loss of a paper-grid batch stepped whole (the 'sweep+loop' bench variant;
-# untimed). Big flows are stepped one at a time (flow_chunk), which avoids that loss; this stays
-# for batched small flows, untimed
-ZMATMUL_PER_FLOW: bool = False
 
 
 def big_flow(cfg: Config, device) -> bool:
@@ -903,12 +779,7 @@ def big_flow(cfg: Config, device) -> bool:
     return torch.device(device).type == "cuda" and cfg.nx * cfg.ny * cfg.nz >= BIG_FLOW_POINTS
 
 
-def compile_options() -> dict:
-    """inductor options of the compiled passes (COMPILE_OPTIONS)."""
-    return dict(COMPILE_OPTIONS)
-
-
-def sweep_options(cfg) -> dict:
+def sweep_options(nz: int) -> dict:
     """inductor options of the compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes,
     which inductor's default max_fusion_size (64) would cut into many kernels, each boundary a
     round trip of the sweep's planes through memory. Pointwise autotuning stays on, and its
@@ -919,9 +790,8 @@ def sweep_options(cfg) -> dict:
     95 us a field on the H100, as slow as an untuned launch, where a tuned 256-element block ran
     at 20 us; with it (and tri_sweep's precomputed cp) the float32 CN sweep runs the paper grid
     at 1.856 ms/step against 2.118 for the dense GEMM (H100, B = 1). Which of the two made the
-    difference is not measured. SWEEP_OPTIONS override."""
-    return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, "triton.spill_threshold": 1 << 16,
-            **SWEEP_OPTIONS}
+    difference is not measured."""
+    return {"max_fusion_size": 8 * nz + 64, "triton.spill_threshold": 1 << 16}
 
 
 RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
@@ -979,7 +849,7 @@ class Channel:
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
             ("sweep" if self.use_compile and not on_cuda else "eig")
         self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
-                               options=sweep_options(cfg), on_the_fly=by_size(INV_ON_THE_FLY))
+                               on_the_fly=by_size(INV_ON_THE_FLY))
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
         # and the wall-velocity profile g_w = c M b for w
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
@@ -994,13 +864,7 @@ class Channel:
         mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
         self.cn_mode = mode if cfg.implicit_z else "explicit"
         self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) \
-            if self.cn_mode in ("band", "block") else None
-        self.cn_block = None
-        if self.cn_mode == "block":
-            self.cn_block = block_size(n, self.cn_band)
-            if self.cn_block is None:
-                raise SolverError(f"cn_solve='block': nz={n} has no divisor between the band half-width "
-                                  f"{self.cn_band} and nz/3; use 'dense'")
+            if self.cn_mode == "band" else None
         self.rk = []
         for (gam, rho), cd, (Mu, Mw) in zip(zip(RK_GAMMA, RK_RHO), cds, Ms):
             f12 = (gam + rho) * cfg.dt
@@ -1008,8 +872,7 @@ class Channel:
                 # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
                 keep = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= self.cn_band
                 Mu, Mw = np.where(keep, Mu, 0.0), np.where(keep, Mw, 0.0)
-                if self.cn_mode == "band":
-                    Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
+                Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
             gu = Mu.sum(axis=1)
             # the coefficients are 0-d tensors, not Python floats, so one compiled graph
             # serves all three substeps instead of one specialisation each
@@ -1019,9 +882,7 @@ class Channel:
                 Mu=t(Mu), Mw=t(Mw), gu=col(gu), gw=col(cd * Mw @ bw),
                 wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=self.device),
                 gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), cn=None)
-            if self.cn_block is not None:
-                s["Mub"], s["Mwb"] = (tuple(t(m) for m in block_matrix(M, self.cn_block)) for M in (Mu, Mw))
-            elif self.cn_band is not None:
+            if self.cn_band is not None:
                 s["cn"] = ("band", t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
             elif self.cn_mode == "sweep":
                 # not fused into the predictor: its own compiled kernel (one graph serves u, v,
@@ -1029,10 +890,6 @@ class Channel:
                 # reads a materialised u* plane by plane instead of inlining the predictor's stencil
                 co = lambda T: tuple(col(x) for x in thomas_factors(T))
                 s["sweep"] = (co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw))
-            elif self.cn_mode == "scan":
-                smode = "pointwise" if self.use_compile and on_cuda else "generic"
-                co = lambda T: tuple(col(x) for x in thomas_coefficients(T))
-                s["cn"] = ("scan", co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw), s["gw"], smode)
             self.rk.append(s)
         shape = (batch, n, cfg.ny, cfg.nx)
         # k zeroed fields of b flows; with FIELD_ARENA views of one allocation. The caching allocator
@@ -1049,7 +906,6 @@ class Channel:
         # replaced each substep, or buffers overwritten when RHS_IN_PLACE (the module switches
         # are read here, once)
         self.rhs_in_place = by_size(RHS_IN_PLACE)
-        self.fused_plane_sum, self.cn_in_state = FUSED_PLANE_SUM, CN_IN_STATE
         # (one slab's worth: a slab's RHS is dead once the slab has stepped)
         self._r = fields(3, self.chunk) if self.rhs_in_place else (None, None, None)
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
@@ -1073,10 +929,10 @@ class Channel:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
             torch._dynamo.config.recompile_limit = max(64, torch._dynamo.config.recompile_limit)
-            comp = functools.partial(torch.compile, dynamic=False, options=compile_options() or None)
+            comp = functools.partial(torch.compile, dynamic=False)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
-            self._cnz = compiled_sweep(sweep_options(cfg))
+            self._cnz = compiled_sweep(sweep_options(n))
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
@@ -1161,12 +1017,9 @@ class Channel:
         if cans:                                         # the wall plane's mean, before u* may overwrite u
             u0 = u[:, 0].mean(dim=(-2, -1), dtype=torch.float64)
         us, vs, ws, us_sum, rhs = self._pred(u, v, w, p, ww, *st.r, c, s["f1"], s["f2"], s["f12"], s["half"],
-                                             s["cn"], not cfg.implicit_z, s["first"],
-                                             self.fused_plane_sum or s["cn"] is not None, self.rhs_in_place)
+                                             s["cn"], not cfg.implicit_z, s["first"], self.rhs_in_place)
         if rhs is not None:
             st.r = rhs                                   # the previous set is freed here
-        if us_sum is None:                               # u* before the z-solve: the sweep/GEMM follow
-            us_sum = self._psum(us)
         # U_b after the implicit solve, from the plane means before it (M acts in z only):
         # float64 and free of the solve's float32 rounding (elementwise products and sums:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
@@ -1179,16 +1032,13 @@ class Channel:
                 us = self._cnz(us, *su)
                 vs = self._cnz(vs, *su)
                 ws = self._cnz(ws, *sw)
-            else:                                        # the dense or the block GEMMs
-                mm, Mu, Mw = (zmatmul_block, s["Mub"], s["Mwb"]) if self.cn_block is not None else \
-                    (zmatmul, s["Mu"], s["Mw"])
+            else:                                        # the dense GEMMs
                 # the state's u, v, w are dead from the predictor to the correction, which
                 # writes them without reading them: the GEMMs write u* there, so u*, v*, w* hold
                 # no buffers of their own through the Poisson phase (3 fields: 12 B/pt in fp32)
-                out = (u, v, w) if self.cn_in_state else (None, None, None)
-                us = mm(Mu, us, out[0])
-                vs = mm(Mu, vs, out[1])
-                ws = mm(Mw, ws, out[2])
+                us = zmatmul(s["Mu"], us, u)
+                vs = zmatmul(s["Mu"], vs, v)
+                ws = zmatmul(s["Mw"], ws, w)
             gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
         if cans:
             # CaNS: f = 1 - <u*>, u* with the whole explicit z-diffusion D u, i.e. the predictor's u*
@@ -1977,8 +1827,8 @@ class RunArgs:
                           "U_b ~1e-10 off)", choices=("exact", "cans"))
     explicit_z: bool = option(False, "treat wall-normal diffusion explicitly (default: Crank-Nicolson)")
     poisson: str = option("auto", "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig "
-                          "(dense eigen-basis), sweep (Thomas, compiled with the solver), thomas (eager loop) or scan "
-                          "(associative scans)", choices=("auto", "eig", "sweep", "thomas", "scan"))
+                          "(dense eigen-basis) or sweep (Thomas, compiled with the solver)",
+                          choices=("auto", "eig", "sweep"))
     compile: bool = option(False, "torch.compile the stencils on the CPU as well (always on with CUDA); pays off "
                            "after a few hundred steps")
     flow_chunk: int = option(0, "flows per pass of the step's kernels, the batch stepped slab after slab; 0 = auto "

@@ -2,7 +2,7 @@
 (one field = Nx*Ny*Nz values), of the tensors the profiler tracks in that window. A proxy for where the
 GPU's peak sits: the CPU inductor backend fuses differently, so confirm on the device.
 
-    PYTHONPATH=. python benchmarks/cpu_memory.py [dense|band|scan|sweep] [auto|eig|sweep]   # CN, Poisson
+    PYTHONPATH=. python benchmarks/cpu_memory.py [dense|band|sweep] [auto|eig|sweep]   # CN, Poisson
 """
 import json
 import os

@@ -48,126 +48,60 @@ def time_steps(flow, n, t0=None):
     return s.elapsed_time(e) / n
 
 
-VARIANTS = {  # name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolson z-solve)
+# a variant is a base name and optional '+' modifiers, e.g. 'sweep+c1', 'compile+graph+small'.
+# base name: (torch.compile, CUDA graph, Poisson z-solve, Crank-Nicolson z-solve)
+BASES = {
     "eager": (False, False, "auto", "auto"), "compile": (True, False, "auto", "auto"),
-    "compile+graph": (True, True, "auto", "auto"), "graph": (False, True, "auto", "auto"),
-    "v5": (True, True, "eig", "dense"),                # session 3's default, the CUDA default again since session 6
-    "thomas": (True, True, "thomas", "auto"), "scan": (True, True, "scan", "auto"),
-    "band": (True, True, "eig", "band"), "dense": (True, True, "eig", "dense"),
-    "cnscan": (True, True, "eig", "scan"), "allscan": (True, True, "scan", "scan"),
-    "bigfuse": (True, True, "eig", "auto"), "autotune": (True, True, "eig", "auto"),
-    "sweep": (True, True, "eig", "sweep"), "psweep": (True, True, "sweep", "auto"),
-    "allsweep": (True, True, "sweep", "sweep"), "sweep+cd": (True, True, "eig", "sweep"),
-    "inline": (True, True, "sweep", "sweep"),          # allsweep, intermediates recomputed, not stored
-    "psum": (True, True, "eig", "sweep"),              # CN sweep, u*'s plane sums in their own pass
-    "allsweep+psum": (True, True, "sweep", "sweep"),
-    "inplace": (True, True, "eig", "sweep"),           # CN sweep, RHS written over the previous
-    "allsweep+inplace": (True, True, "sweep", "sweep"),
-    "dense+inplace": (True, True, "eig", "dense"), "dense+psum": (True, True, "eig", "dense"),
-    "sweep2": (True, True, "eig", "sweep"), "allsweep2": (True, True, "sweep", "sweep"),   # two-pass sweeps
-    "sweep+mat": (True, True, "eig", "sweep"), "allsweep+mat": (True, True, "sweep", "sweep"),
-    "sweep4": (True, True, "eig", "sweep"), "allsweep4": (True, True, "sweep", "sweep"),
-    "dense+cnbuf": (True, True, "eig", "dense"),      # the CN GEMMs into buffers of their own (session 6's timed default)
-    "dense+bigfuse": (True, True, "eig", "dense"), "dense+inline": (True, True, "eig", "dense"),
-    # the band-truncated CN inverse as block-tridiagonal batched GEMMs over overlapping z-windows
-    "block": (True, True, "eig", "block"), "block+inplace": (True, True, "eig", "block"),
-    # +ws: cuBLAS workspaces of 8 x 16 KiB (CUBLAS_WORKSPACE_CONFIG=:16:8) instead of 32 MiB each
-    "sweep+ws": (True, True, "eig", "sweep"), "inplace+ws": (True, True, "eig", "sweep"),
-    "dense+inplace+ws": (True, True, "eig", "dense"),
-    "sweep+ws+fly": (True, True, "eig", "sweep"),    # + the eig Poisson's 1/eigenvalue on the fly
-    "inplace+ws+fly": (True, True, "eig", "sweep"),  # + RHS_IN_PLACE
-    "sweep+loop": (True, True, "eig", "sweep"),      # B > 1: the eig Poisson's GEMMs one flow at a time
-    "dense+loop": (True, True, "eig", "dense"),      # B > 1: every z-GEMM one flow at a time
-    # the batch stepped in slabs of c flows (Config.flow_chunk), one after the other in one graph
-    "sweep+c1": (True, True, "eig", "sweep"), "sweep+c2": (True, True, "eig", "sweep"),
-    "sweep+c4": (True, True, "eig", "sweep"), "sweep+c8": (True, True, "eig", "sweep"),
-    "sweep+ws+c1": (True, True, "eig", "sweep"), "sweep+ws+fly+c1": (True, True, "eig", "sweep"),
-    "inplace+ws+fly+c1": (True, True, "eig", "sweep"), "dense+c1": (True, True, "eig", "dense"),
-    "dense+c4": (True, True, "eig", "dense"),
-    "inplace+fly": (True, True, "eig", "sweep"), "inplace+fly+c1": (True, True, "eig", "sweep"),
-    "dense+inplace+fly": (True, True, "eig", "dense"), "dense+inplace+ws+fly": (True, True, "eig", "dense"),
-    # +vec: the whole batch at once; s8+vec: session 8's float32 CUDA default (the RHS replaced,
-    # the stored inverse). A switch a variant does not name takes the solver's default, auto since
-    # session 9: on the paper grid plain 'sweep' (and the '+cN' rows) now run RHS_IN_PLACE and
-    # INV_ON_THE_FLY, which session 9's call-1 rows sweep, sweep+c1/c2/c4 ran without
-    "s8+vec": (True, True, "eig", "sweep"), "sweep+vec": (True, True, "eig", "sweep"),
-    "arena": (True, True, "auto", "auto"), "arena+ws": (True, True, "auto", "auto"),  # the defaults + FIELD_ARENA
-    # session 9's defaults: separate field allocations, PyTorch's 32 MiB cuBLAS workspaces (:4096:8 is
-    # its Hopper default size); since session 10 the solver sets :16:8 and big flows take FIELD_ARENA
-    "s9": (True, True, "auto", "auto"), "dense+vec": (True, True, "eig", "dense"),
+    "graph": (False, True, "auto", "auto"), "compile+graph": (True, True, "auto", "auto"),
+    "dense": (True, True, "eig", "dense"), "sweep": (True, True, "eig", "sweep"),
+    "band": (True, True, "eig", "band"), "psweep": (True, True, "sweep", "auto"),
+    "allsweep": (True, True, "sweep", "sweep"),
 }
-# flows per slab (Config.flow_chunk) of the '+cN' variants; '+vec' rows take the whole batch, others auto
-CHUNKS = {v: int(v.rsplit("+c", 1)[1]) for v in VARIANTS if v.rsplit("+c", 1)[-1].isdigit()}
+# modifiers: cN = the batch in slabs of N flows (Config.flow_chunk), vec = the whole batch at once,
+# big / small = the big-flow layout forced on / off (Channel's big: slabs of one flow, the RHS in
+# place, the Poisson inverse on the fly, the fields in one allocation), ws = cuBLAS workspaces of
+# 8 x 16 KiB (the solver's own default, kept so that recorded row names run), ws32 = PyTorch's
+# own 32 MiB workspaces
+MODIFIERS = ("vec", "big", "small", "ws", "ws32")
 
 
-def flow_chunk(variant, batch):
-    return batch if variant.endswith("+vec") else CHUNKS.get(variant, 0)
+def parse_variant(variant):
+    """{compile, graph, poisson, cn, chunk (None = auto, 'vec' = the batch), big, env} of a variant."""
+    name = "compile+graph" if variant.startswith("compile+graph") else variant.split("+")[0]
+    if name not in BASES:
+        raise ValueError(f"unknown variant '{variant}' (bases: {', '.join(BASES)})")
+    compile_, graph, poisson, cn = BASES[name]
+    out = dict(compile=compile_, graph=graph, poisson=poisson, cn=cn, chunk=None, big=None, env={})
+    for m in filter(None, variant[len(name):].split("+")):
+        if m[:1] == "c" and m[1:].isdigit():
+            out["chunk"] = int(m[1:])
+        elif m not in MODIFIERS:
+            raise ValueError(f"unknown modifier '+{m}' in '{variant}' (cN, {', '.join(MODIFIERS)})")
+        elif m == "vec":
+            out["chunk"] = "vec"
+        elif m in ("big", "small"):
+            out["big"] = m == "big"
+        else:
+            out["env"]["CUBLAS_WORKSPACE_CONFIG"] = ":16:8" if m == "ws" else ":4096:8"
+    return out
 
 
-# environment of a variant's row (read by CUDA libraries at their first use: set in the isolated
-# row's process before it starts, and by configure for rows run in this process). Since session 10
-# importing solver sets :16:8 itself, so the '+ws' rows equal their plain names and 's9' restores
-# PyTorch's own size
-ENVS = {v: {"CUBLAS_WORKSPACE_CONFIG": ":16:8"} for v in VARIANTS if "+ws" in v}
-ENVS["s9"] = {"CUBLAS_WORKSPACE_CONFIG": ":4096:8"}
-# inductor options of the variants that differ only in how the passes are compiled
-OPTIONS = {"bigfuse": {"max_fusion_size": 512}, "dense+bigfuse": {"max_fusion_size": 512},
-           "autotune": {"max_autotune_pointwise": True, "coordinate_descent_tuning": True},
-           # inductor stores a pointwise node read by several stencil taps (realize_*); with
-           # the thresholds out of reach everything is recomputed in its consumer's kernel
-           "inline": {"realize_reads_threshold": 1000, "realize_opcount_threshold": 100000,
-                      "realize_acc_reads_threshold": 1000}}
-OPTIONS["dense+inline"] = OPTIONS["inline"]
-# options for the compiled Thomas sweeps only (their launch configuration; 'sweep' itself now
-# autotunes, as session 4's 'sweep+at' row did)
-SWEEP_OPTS = {"sweep+cd": {"coordinate_descent_tuning": True},
-              "sweep+mat": {"max_autotune_pointwise": True}, "allsweep+mat": {"max_autotune_pointwise": True},
-              # session 4's timed sweep+at fusion limit (4 Nz + 64 for Nz = 100)
-              "sweep4": {"max_fusion_size": 464}, "allsweep4": {"max_fusion_size": 464},
-              # the sweeps keep inductor's defaults: each y_k has two users, and recomputing
-              # both would grow the unrolled recurrence exponentially
-              "inline": {"realize_reads_threshold": 4, "realize_opcount_threshold": 30,
-                         "realize_acc_reads_threshold": 8}}
+def flow_chunk(v, batch):
+    return batch if v["chunk"] == "vec" else (v["chunk"] or 0)
 
 
-# the solver's kernel-layout switches (module constants, read at construction) per variant
-SWITCH_DEFAULTS = {"FUSED_PLANE_SUM": S.FUSED_PLANE_SUM, "RHS_IN_PLACE": S.RHS_IN_PLACE,
-                   "SWEEP_PASSES": S.SWEEP_PASSES, "CN_IN_STATE": S.CN_IN_STATE,
-                   "INV_ON_THE_FLY": S.INV_ON_THE_FLY, "ZMATMUL_PER_FLOW": S.ZMATMUL_PER_FLOW,
-                   "FIELD_ARENA": S.FIELD_ARENA}
-SWITCHES = {"psum": {"FUSED_PLANE_SUM": False}, "allsweep+psum": {"FUSED_PLANE_SUM": False},
-            "inplace": {"RHS_IN_PLACE": True}, "allsweep+inplace": {"RHS_IN_PLACE": True},
-            "dense+inplace": {"RHS_IN_PLACE": True}, "dense+psum": {"FUSED_PLANE_SUM": False},
-            "sweep2": {"SWEEP_PASSES": 2}, "allsweep2": {"SWEEP_PASSES": 2},
-            "dense+cnbuf": {"CN_IN_STATE": False}, "block+inplace": {"RHS_IN_PLACE": True},
-            "inplace+ws": {"RHS_IN_PLACE": True}, "dense+inplace+ws": {"RHS_IN_PLACE": True},
-            "sweep+ws+fly": {"INV_ON_THE_FLY": True}, "inplace+ws+fly": {"INV_ON_THE_FLY": True, "RHS_IN_PLACE": True},
-            "sweep+loop": {"ZMATMUL_PER_FLOW": True}, "dense+loop": {"ZMATMUL_PER_FLOW": True},
-            "sweep+ws+fly+c1": {"INV_ON_THE_FLY": True},
-            "inplace+ws+fly+c1": {"INV_ON_THE_FLY": True, "RHS_IN_PLACE": True}}
-for _v in ("inplace+fly", "inplace+fly+c1", "dense+inplace+fly", "dense+inplace+ws+fly"):
-    SWITCHES[_v] = {"INV_ON_THE_FLY": True, "RHS_IN_PLACE": True}
-SWITCHES["s8+vec"] = {"INV_ON_THE_FLY": False, "RHS_IN_PLACE": False}
-SWITCHES["arena"] = SWITCHES["arena+ws"] = {"FIELD_ARENA": True}
-SWITCHES["s9"] = {"FIELD_ARENA": False}
-
-
-def configure(variant):
-    """Set the solver's inductor options and kernel-layout switches for a variant ('' = defaults)."""
-    S.COMPILE_OPTIONS.clear()
-    S.COMPILE_OPTIONS.update(OPTIONS.get(variant, {}))
-    S.SWEEP_OPTIONS.clear()
-    S.SWEEP_OPTIONS.update(SWEEP_OPTS.get(variant, {}))
-    for name, default in SWITCH_DEFAULTS.items():
-        setattr(S, name, SWITCHES.get(variant, {}).get(name, default))
-    os.environ.update(ENVS.get(variant, {}))
+def configure(v):
+    """The layout switches and the environment of a parsed variant."""
+    for name in ("RHS_IN_PLACE", "INV_ON_THE_FLY", "FIELD_ARENA"):
+        setattr(S, name, v["big"])
+    os.environ.update(v["env"])
 
 
 def run(preset, dtype, batch, variant, n=60):
-    compile_, graph, poisson, cn = VARIANTS[variant]
-    configure(variant)
-    cfg = S.Config.preset(preset, compile=compile_, cuda_graph=graph, poisson=poisson, cn_solve=cn,
-                          flow_chunk=flow_chunk(variant, batch))
+    v = parse_variant(variant)
+    configure(v)
+    cfg = S.Config.preset(preset, compile=v["compile"], cuda_graph=v["graph"], poisson=v["poisson"],
+                          cn_solve=v["cn"], flow_chunk=flow_chunk(v, batch))
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()
@@ -213,13 +147,14 @@ def run(preset, dtype, batch, variant, n=60):
 
 def run_isolated(preset, dtype, batch, variant, timeout):
     """One row in a fresh process: its memory figures then start from an empty caching
-    allocator (in one process they depend on how earlier rows' blocks fell: 63 vs 89 B/pt for
-    the same row in session 3), and a row that hangs compiling is killed after `timeout` s
+    allocator (in one process they depend on how earlier rows' blocks fell: 63 against 89 B/pt
+    for the same row were seen), and a row that hangs compiling is killed after `timeout` s
     instead of blocking the rest."""
     row = f"{preset}:{str(dtype).split('.')[-1]}:{batch}:{variant}"
     cmd = [sys.executable, os.path.abspath(__file__), "--no-check", "--plan", row, "--row-only"]
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env={**os.environ, **ENVS.get(variant, {})})
+        env = {**os.environ, **parse_variant(variant)["env"]}
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
         if p.returncode == 0 and lines:
             return json.loads(lines[-1])
@@ -246,9 +181,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="paper and mfu at B=1 only")
     ap.add_argument("--out", default=os.environ.get("OUT", "runs/bench"), help="folder for bench.json")
-    ap.add_argument("--variants", default="eager,compile,compile+graph,thomas",
-                    help="comma-separated: " + ", ".join(VARIANTS))
-    ap.add_argument("--profile", action="store_true", help="only profile paper/float32 kernels (env PROFILE_B: batch, default 1)")
+    ap.add_argument("--variants", default="eager,compile,compile+graph",
+                    help="comma-separated BASE[+MOD...]: bases " + ", ".join(BASES) + "; modifiers cN, "
+                    + ", ".join(MODIFIERS))
+    ap.add_argument("--profile", action="store_true", help="only profile paper/float32 kernels (env PROFILE_B: "
+                    "batch, default 1; VARIANT: a variant; POISSON, CN: its z-solves)")
     ap.add_argument("--no-check", action="store_true", help="skip the compile+graph vs eager check")
     ap.add_argument("--plan", default="", help="explicit rows preset:dtype:batch:variant,... "
                     "(e.g. paper:float32:1:compile+graph); overrides --quick/--variants")
@@ -258,11 +195,12 @@ def main():
     ap.add_argument("--row-only", action="store_true", help=argparse.SUPPRESS)   # child of --isolate
     a = ap.parse_args()
     if a.profile:
-        configure(os.environ.get("VARIANT", ""))         # a variant's options and switches (z-solves: POISSON, CN)
+        v = parse_variant(os.environ.get("VARIANT", "compile"))
+        configure(v)
         B = int(os.environ.get("PROFILE_B", "1"))      # batch size of the profiled flows
-        cfg = S.Config.preset("paper", cuda_graph=False, poisson=os.environ.get("POISSON", "auto"),
-                              cn_solve=os.environ.get("CN", "auto"),
-                              flow_chunk=flow_chunk(os.environ.get("VARIANT", ""), B))
+        cfg = S.Config.preset("paper", compile=v["compile"], cuda_graph=False,
+                              poisson=os.environ.get("POISSON", v["poisson"]),
+                              cn_solve=os.environ.get("CN", v["cn"]), flow_chunk=flow_chunk(v, B))
         flow = S.Channel(cfg, batch=B, device="cuda", dtype=torch.float32)
         flow.init_laminar(noise=0.2, vortices=0.2)
         flow.advance(5)

@@ -100,23 +100,25 @@ def _poisson_error(n, method):
 def test_poisson_second_order_and_methods_agree():
     e = [_poisson_error(n, "eig") for n in (8, 16, 32)]
     assert e[0] / e[1] > 3.3 and e[1] / e[2] > 3.6, e
-    assert abs(_poisson_error(16, "thomas") - e[1]) < 1e-10
+    assert abs(_poisson_error(16, "sweep") - e[1]) < 1e-10
 
 
-@pytest.mark.parametrize("method", ["thomas", "scan", "sweep"])
-def test_poisson_methods_identical_on_random_rhs(method):
-    """Thomas (loop over z) and Thomas as associative scans (the GPU variant; eager here)
-    equal the eigen-basis solve."""
+@pytest.mark.parametrize("compiled", [False, True])
+def test_poisson_methods_identical_on_random_rhs(compiled):
+    """The Thomas sweep per wavenumber pair (a loop over z eager, one unrolled kernel compiled)
+    equals the eigen-basis solve."""
     cfg = small(nx=8, ny=12, nz=10)
     g = S.Grid(cfg)
     f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64)
     f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 96)
     a = S.Poisson(g, "cpu", F64, "eig").solve(f)
-    b = S.Poisson(g, "cpu", F64, method).solve(f)
+    b = S.Poisson(g, "cpu", F64, "sweep", compiled=compiled).solve(f)
     assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
+    with pytest.raises(S.SolverError, match="Poisson method"):
+        S.Poisson(g, "cpu", F64, "thomas")
 
 
-@pytest.mark.parametrize("method", ["eig", "sweep", "scan"])
+@pytest.mark.parametrize("method", ["eig", "sweep"])
 def test_poisson_float32_accuracy_on_stretched_grid(method):
     """In float32 every z-solve stays at round-off of the float64 solve on the paper's z-grid
     (gr 1.8, 100 cells), the low wavenumbers included: pivots made in the working precision
@@ -152,14 +154,14 @@ def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, 
     assert float(mean.abs().max()) < 1e3 * tol
 
 
-def test_zmatmul_per_flow_equals_batched(monkeypatch):
-    """ZMATMUL_PER_FLOW (B GEMMs of one flow) gives the batched GEMM's product, into a given
-    buffer and into a new one (the flow: test_kernel_layout_switches_keep_the_flow)."""
+@pytest.mark.parametrize("batch", [1, 3])
+def test_zmatmul_applies_the_matrix_along_z(batch):
+    """zmatmul (one GEMM of one flow, a batched GEMM of several) gives M a along z, into a
+    given buffer and into a new one."""
     gen = torch.Generator().manual_seed(2)
     M = torch.randn(10, 10, dtype=F64, generator=gen)
-    a = torch.randn(3, 10, 4, 6, dtype=F64, generator=gen)
+    a = torch.randn(batch, 10, 4, 6, dtype=F64, generator=gen)
     ref = torch.einsum("kl,blyx->bkyx", M, a)
-    monkeypatch.setattr(S, "ZMATMUL_PER_FLOW", True)
     out = torch.empty_like(a)
     assert S.zmatmul(M, a, out) is out
     assert torch.allclose(out, ref, atol=1e-13) and torch.allclose(S.zmatmul(M, a), ref, atol=1e-13)
@@ -517,11 +519,10 @@ def test_cli_resume_equals_uninterrupted(tmp_path):
     assert np.array_equal(pa["uu"], pb["uu"]) and np.array_equal(pa["U"], pb["U"])
 
 
-@pytest.mark.parametrize("mode", ["band", "block", "scan", "sweep"])
+@pytest.mark.parametrize("mode", ["band", "sweep"])
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 2e-6)])
-def test_banded_and_scan_crank_nicolson_equal_dense(mode, dtype, tol):
-    """The truncated-band CN inverse (as a stencil, or as block-tridiagonal GEMMs over
-    overlapping z-windows) and the associative-scan Thomas solve are the dense inverse to
+def test_banded_and_sweep_crank_nicolson_equal_dense(mode, dtype, tol):
+    """The truncated-band CN inverse (a stencil) and the Thomas sweep are the dense inverse to
     round-off."""
     cfg = small(nz=40, gr=1.8, dt=0.0085)
     out = []
@@ -534,21 +535,6 @@ def test_banded_and_scan_crank_nicolson_equal_dense(mode, dtype, tol):
         [np.linalg.inv(np.eye(40) - 1e-6 * S.Grid(cfg).lap_centre("dirichlet"))], 2.2e-16) < 39
     for a, b in zip(out[0], out[1]):
         assert (a - b).abs().max() < tol * max(1.0, float(b.abs().max())), (a - b).abs().max()
-
-
-def test_block_crank_nicolson_blocks_and_refusal():
-    """block_matrix puts every band entry of M into its z-window (the windowed product is M a
-    exactly), and a grid whose nz has no block size is refused with a clear error."""
-    rng = np.random.default_rng(0)
-    n, b, s = 12, 3, 4
-    M = np.where(np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= b, rng.standard_normal((n, n)), 0.0)
-    a = torch.tensor(rng.standard_normal((2, n, 3, 2)))
-    out = torch.empty_like(a)
-    S.zmatmul_block(tuple(torch.tensor(m) for m in S.block_matrix(M, s)), a, out)
-    assert torch.allclose(out, torch.einsum("kj,bjyx->bkyx", torch.tensor(M), a), atol=1e-13)
-    assert S.block_size(12, 3) == 3 and S.block_size(12, 5) is None and S.block_size(100, 9) == 10
-    with pytest.raises(S.SolverError, match="no divisor"):
-        S.Channel(small(nz=17, dt=0.0085, cn_solve="block"))
 
 
 def test_reset_member_after_blowup_is_clean():
@@ -570,7 +556,7 @@ def test_reset_member_after_blowup_is_clean():
 
 
 
-@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep"), ("dense", "eig"), ("block", "eig")])
+@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep"), ("dense", "eig")])
 def test_compiled_path_equals_eager(cn, poisson):
     """The GPU code path (torch.compile'd fused stencils, in-place state updates; the banded CN
     and sweep Poisson of compiled CPU runs, the unrolled Thomas sweeps, or the dense CN GEMM
@@ -588,25 +574,16 @@ def test_compiled_path_equals_eager(cn, poisson):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
 
-@pytest.mark.parametrize("switch,values,cn", [("FUSED_PLANE_SUM", (True, False), "sweep"),
-                                              ("RHS_IN_PLACE", (True, False), "sweep"),
-                                              ("SWEEP_PASSES", (1, 2), "sweep"),
-                                              ("CN_IN_STATE", (True, False), "dense"),
-                                              ("CN_IN_STATE", (True, False), "block"),
-                                              ("ZMATMUL_PER_FLOW", (False, True), "dense"),
+@pytest.mark.parametrize("switch,values,cn", [("RHS_IN_PLACE", (True, False), "sweep"),
                                               ("INV_ON_THE_FLY", (False, True), "dense"),
                                               ("FIELD_ARENA", (False, True), "sweep")])
 def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values, cn):
-    """The GPU kernel-layout switches compute the same flow: U_b's float64 plane sums of u*
-    taken inside the predictor or in a pass of their own (FUSED_PLANE_SUM), the new RHS
-    returned or written over the previous (RHS_IN_PLACE), the compiled Thomas sweeps as one
-    kernel or two (SWEEP_PASSES; compiled only), the dense CN GEMMs writing u* into the state
-    or into buffers of their own (CN_IN_STATE), the z-GEMMs of a batch one flow at a time
-    (ZMATMUL_PER_FLOW), the eig Poisson's inverse eigenvalues made on the fly (INV_ON_THE_FLY;
+    """The GPU kernel-layout switches compute the same flow: the new RHS returned or written
+    over the previous (RHS_IN_PLACE), the eig Poisson's inverse eigenvalues made on the fly (INV_ON_THE_FLY;
     eager only, the compiled runs take the sweep Poisson), the fields as views of one
     allocation (FIELD_ARENA). Bitwise in eager code, to round-off through the
     compiled passes (the CN after the predictor, as on CUDA; the Poisson sweep)."""
-    cfg = small(nz=24 if cn == "block" else 16, dt=0.0085, cn_solve=cn)    # block: nz needs a divisor >= b
+    cfg = small(nz=16, dt=0.0085, cn_solve=cn)
     for comp in (False, True):
         out = []
         for on in values:
@@ -621,9 +598,9 @@ def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values, cn):
             assert err == 0.0 if not comp else err < 1e-12 * max(1.0, float(b.abs().max())), err
 
 
-def test_two_pass_sweep_is_the_thomas_solve():
-    """tri_forward + tri_back (SWEEP_PASSES=2's kernels) equal the one-pass sweep bitwise and
-    solve the tridiagonal system (against a dense solve), with the Poisson's scale."""
+def test_sweep_is_the_thomas_solve():
+    """tri_sweep from thomas_factors solves the tridiagonal system (against a dense solve), with
+    the Poisson's scale."""
     g = torch.Generator().manual_seed(2)
     n = 12
     lo, up = torch.rand(n, generator=g, dtype=torch.float64), torch.rand(n, generator=g, dtype=torch.float64)
@@ -634,8 +611,6 @@ def test_two_pass_sweep_is_the_thomas_solve():
     assert torch.equal(lo_.flatten(), lo)
     r = torch.randn(2, n, 3, 5, generator=g, dtype=torch.float64)
     one = S.tri_sweep(r, lo_, cp, deni, scale=0.25)
-    two = S.tri_back(S.tri_forward(r, lo_, deni), cp, scale=0.25)
-    assert torch.equal(one, two)
     ref = 0.25 * torch.linalg.solve(T, r.movedim(1, -1).unsqueeze(-1)).squeeze(-1).movedim(-1, 1)
     assert (one - ref).abs().max() < 1e-13
 
@@ -820,6 +795,9 @@ def test_cans_grid_files_read_alike_and_bad_grids_refused(tmp_path):
         small(zf=(0.0, 0.5, 1.0)).check()
     with pytest.raises(S.SolverError, match="forcing"):
         small(forcing="nope").check()
+    for bad in (dict(poisson="thomas"), dict(poisson="scan"), dict(cn_solve="block"), dict(cn_solve="scan")):
+        with pytest.raises(S.SolverError, match=next(iter(bad))):
+            small(**bad).check()
 
 
 def test_cans_forcing_leaves_ub_off_and_equals_exact_with_explicit_diffusion():
