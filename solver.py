@@ -558,7 +558,7 @@ def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explic
     ruo, rvo, rwo: the previous substep's right-hand sides (not read in the first substep,
     rho = 0). in_place: overwrite them with this substep's (one set of RHS buffers lives
     instead of an old and a new set, 12 B/pt in float32; on the H100 it measured faster on the
-    paper grid, where it is on by default, and slower on the mfu batch: RHS_IN_PLACE).
+    paper grid, where it is on by default, and slower on the mfu batch: Channel's big).
     Returns (us, vs, ws, float64 plane sums of u* before the z-solve, the new RHS or None when
     in place)."""
     ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
@@ -656,11 +656,12 @@ class Poisson:
     memory-bound kernel over the wavenumber pairs, a thread per column; eager, a loop over z."""
 
     def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False,
-                 on_the_fly: bool | None = None):
+                 on_the_fly: bool = False):
         cfg = grid.cfg
         if method not in ("eig", "sweep"):
             raise SolverError(f"Poisson method '{method}': choose 'eig' or 'sweep'")
         self.method, self.nx, self.ny, self.nz = method, cfg.nx, cfg.ny, cfg.nz
+        self.on_the_fly = on_the_fly and method == "eig"
         kx = np.arange(cfg.nx // 2 + 1)
         ky = np.fft.fftfreq(cfg.ny, 1.0 / cfg.ny)
         lx = (2 * np.cos(2 * np.pi * kx / cfg.nx) - 2) / grid.dx ** 2
@@ -680,8 +681,6 @@ class Poisson:
             self.V = torch.tensor(V, dtype=rdtype, device=device)
             self.Vi = torch.tensor(Vi, dtype=rdtype, device=device)
             self.scale = 1.0 / (cfg.nx * cfg.ny)        # the inverse FFT's 1/N, saving it a pass
-            # the argument, else the module switch (its auto, None, is off here: the Channel decides it)
-            self.on_the_fly = bool(on_the_fly if on_the_fly is not None else INV_ON_THE_FLY)
             if self.on_the_fly:
                 # the eigenvalues of D_xx + D_yy + D_zz, lam_k + lxy_ji, summed in the division's
                 # compiled kernel instead of stored (a spectrum-sized array: 2 B/pt in float32, a
@@ -754,28 +753,13 @@ class Poisson:
 # ----------------------------------------------------------------------------------
 # The channel: state, time stepping, flow-rate forcing, sensing, energy terms
 # ----------------------------------------------------------------------------------
-# A flow of at least this many grid points fills the H100 on its own (the paper grid, 6.6 M): the
-# step's auto choices below differ for such flows on CUDA (H100 measurements, BENCHMARKS.md)
-BIG_FLOW_POINTS: int = 2 ** 22
-# the new right-hand sides written over the previous ones (rk_predictor's in_place): fewer live
-# bytes. None = auto: on for big flows on CUDA (H100, with INV_ON_THE_FLY: paper fp32 B=1
-# 1.851 ms/step and 60.2 B/pt against 1.865 and 62.4 off; fp64 3.304 against 3.419), off elsewhere
-# (mfu fp32 B=128 with both: 18.049 against 15.550 ms/step; RHS_IN_PLACE alone 16.210 against
-# 15.556, INV_ON_THE_FLY alone 15.499, within noise of the default, so left as it is)
-RHS_IN_PLACE: bool | None = None
-# the eig Poisson's 1/(lam_k + lxy) computed in its (compiled) division kernel instead of read from
-# a stored spectrum-sized array: 2 B/pt less in float32. None = auto: as RHS_IN_PLACE (timed together
-# with it on the paper grid, alone on the mfu: see RHS_IN_PLACE)
-INV_ON_THE_FLY: bool | None = None
-# the state's u, v, w, p (and the in-place RHS) as views of one allocation (Channel.__init__):
-# 6 MiB less padding on the paper grid at B = 1 (fp32), by the caching allocator's rounding.
-# None = auto: on for big flows on CUDA (H100: paper fp32 B=1 1.939 ms/step and 59.2
-# B/pt against 1.935 and 60.2 off, one call), off elsewhere (small fields are not padded so)
-FIELD_ARENA: bool | None = None
+# A flow of at least this many grid points fills an H100 on its own (the paper grid, 6.6 M; the
+# mfu is 0.4 M): such flows take the big-flow layout of the step (Channel, big_flow)
+BIG_FLOW_POINTS = 2 ** 22
 
 
 def big_flow(cfg: Config, device) -> bool:
-    """A flow that fills the GPU on its own (BIG_FLOW_POINTS): the auto choices for it differ."""
+    """Whether a flow fills the GPU on its own (CUDA, >= BIG_FLOW_POINTS): Channel's default layout."""
     return torch.device(device).type == "cuda" and cfg.nx * cfg.ny * cfg.nz >= BIG_FLOW_POINTS
 
 
@@ -808,19 +792,26 @@ class Channel:
     u_d, w_d = flow.detection_plane(); s = flow.scalars()   # dict of (B,) float64
     """
 
-    def __init__(self, cfg: Config, batch: int = 1, device="cpu", dtype=torch.float64):
+    def __init__(self, cfg: Config, batch: int = 1, device="cpu", dtype=torch.float64, big: bool | None = None):
+        """big: the big-flow layout on or off; None = big_flow(cfg, device), i.e. on for the paper grid
+        on CUDA. Forcing it is for tests and benchmarks: it changes memory and speed, not the flow."""
         cfg.check()
         if batch < 1:
             raise SolverError("batch must be >= 1")
         self.cfg, self.B = cfg, batch
         self.device, self.dtype = torch.device(device), dtype
-        big = big_flow(cfg, self.device)
-        by_size = lambda switch: big if switch is None else switch   # a module switch's None: decided by size
-        # auto: a big flow one at a time (H100, paper fp32 B = 24: 43.355 ms/step in slabs of
-        # 1 flow, 1.806 a flow, against 1.865 at B = 1; the whole batch at once: 1.902 a flow on
-        # another H100; slabs of 2: 43.052, but 1.5 B/pt more and kernels of their own to compile;
-        # slabs of 4: 158.5, unexplained). Smaller flows: the whole batch (mfu B = 128: 0.121 ms a flow)
-        self.chunk = min(batch, cfg.flow_chunk) if cfg.flow_chunk > 0 else (1 if big else batch)
+        # The big-flow layout (H100 measurements, BENCHMARKS.md). A batch of big flows steps one
+        # flow at a time (paper fp32 B = 24: 1.806 ms a flow against 1.902 with the batch whole;
+        # slabs of 2 gained 0.7 % for 1.5 B/pt more and kernels of their own; smaller flows step
+        # as one batch: mfu B = 128, 0.121 ms a flow). The new right-hand sides are written over
+        # the previous ones (one set of RHS buffers lives instead of two: 12 B/pt in float32)
+        # and the eig Poisson makes 1/(lam + lxy) in its division kernel instead of reading a
+        # stored spectrum-sized array (2 B/pt): paper fp32 B = 1, 1.851 ms/step and 60.2 B/pt
+        # against 1.865 and 62.4 without both; on the mfu batch (B = 128) they were 4-16 %
+        # slower. The fields are views of one allocation, which saves the caching allocator's
+        # 1 MiB padding of each 25 MiB paper-grid field (small fields are not padded so).
+        self.big = big_flow(cfg, self.device) if big is None else bool(big)
+        self.chunk = min(batch, cfg.flow_chunk) if cfg.flow_chunk > 0 else (1 if self.big else batch)
         self.grid = g = Grid(cfg)
         on_cuda = self.device.type == "cuda"
         self.use_compile = on_cuda if cfg.compile is None else cfg.compile
@@ -849,7 +840,7 @@ class Channel:
         self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
             ("sweep" if self.use_compile and not on_cuda else "eig")
         self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
-                               on_the_fly=by_size(INV_ON_THE_FLY))
+                               on_the_fly=self.big)
         # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
         # and the wall-velocity profile g_w = c M b for w
         Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
@@ -892,20 +883,17 @@ class Channel:
                 s["sweep"] = (co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw))
             self.rk.append(s)
         shape = (batch, n, cfg.ny, cfg.nx)
-        # k zeroed fields of b flows; with FIELD_ARENA views of one allocation. The caching allocator
-        # rounds a segment of > 10 MiB up to 2 MiB; a paper-grid fp32 field is 25 MiB, so separate
-        # fields each hold 1 MiB of padding (0.16 B/pt at B = 1)
-        arena = by_size(FIELD_ARENA)
+        # k zeroed fields of b flows; big: views of one allocation (the caching allocator rounds a
+        # segment of > 10 MiB up to 2 MiB)
         def fields(k, b):
-            if arena:
+            if self.big:
                 return torch.zeros((k, b) + shape[1:], device=self.device, dtype=dtype).unbind(0)
             return tuple(torch.zeros((b,) + shape[1:], device=self.device, dtype=dtype) for _ in range(k))
         self.u, self.v, self.w, self.p = fields(4, batch)
         # the RK3 right-hand sides, carried between substeps (not between steps: the first
         # substep does not read them, so they are no part of the state or of a restart):
-        # replaced each substep, or buffers overwritten when RHS_IN_PLACE (the module switches
-        # are read here, once)
-        self.rhs_in_place = by_size(RHS_IN_PLACE)
+        # replaced each substep, or buffers overwritten in place (big)
+        self.rhs_in_place = self.big
         # (one slab's worth: a slab's RHS is dead once the slab has stepped)
         self._r = fields(3, self.chunk) if self.rhs_in_place else (None, None, None)
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
@@ -1071,7 +1059,7 @@ class Channel:
     def _step_impl(self):
         # the batch in slabs of flow_chunk flows, one after the other: each slab's intermediates
         # (the RK right-hand sides, u*, the Poisson's) are freed before the next slab allocates
-        # its own, so the scratch is one slab's; without RHS_IN_PLACE the RHS lives only in the step
+        # its own, so the scratch is one slab's; unless written in place, the RHS lives only in the step
         forces = []
         for lo in range(0, self.B, self.chunk):
             st = self._slab(lo, min(lo + self.chunk, self.B))

@@ -90,16 +90,9 @@ def flow_chunk(v, batch):
     return batch if v["chunk"] == "vec" else (v["chunk"] or 0)
 
 
-def configure(v):
-    """The layout switches and the environment of a parsed variant."""
-    for name in ("RHS_IN_PLACE", "INV_ON_THE_FLY", "FIELD_ARENA"):
-        setattr(S, name, v["big"])
-    os.environ.update(v["env"])
-
-
 def run(preset, dtype, batch, variant, n=60):
     v = parse_variant(variant)
-    configure(v)
+    os.environ.update(v["env"])                        # read by cuBLAS at its first GEMM in this process
     cfg = S.Config.preset(preset, compile=v["compile"], cuda_graph=v["graph"], poisson=v["poisson"],
                           cn_solve=v["cn"], flow_chunk=flow_chunk(v, batch))
     gc.collect()                                       # objects of earlier rows must not be freed mid-row
@@ -108,7 +101,7 @@ def run(preset, dtype, batch, variant, n=60):
     base = torch.cuda.memory_allocated()
     base_reserved = torch.cuda.memory_reserved()
     t0 = time.time()
-    flow = S.Channel(cfg, batch=batch, device="cuda", dtype=dtype)
+    flow = S.Channel(cfg, batch=batch, device="cuda", dtype=dtype, big=v["big"])
     flow.init_laminar(noise=0.2, vortices=0.2)         # its projection compiles the Poisson solve
     ms = time_steps(flow, n, t0)
     warm = flow.warmup_s
@@ -196,12 +189,12 @@ def main():
     a = ap.parse_args()
     if a.profile:
         v = parse_variant(os.environ.get("VARIANT", "compile"))
-        configure(v)
+        os.environ.update(v["env"])
         B = int(os.environ.get("PROFILE_B", "1"))      # batch size of the profiled flows
         cfg = S.Config.preset("paper", compile=v["compile"], cuda_graph=False,
                               poisson=os.environ.get("POISSON", v["poisson"]),
                               cn_solve=os.environ.get("CN", v["cn"]), flow_chunk=flow_chunk(v, B))
-        flow = S.Channel(cfg, batch=B, device="cuda", dtype=torch.float32)
+        flow = S.Channel(cfg, batch=B, device="cuda", dtype=torch.float32, big=v["big"])
         flow.init_laminar(noise=0.2, vortices=0.2)
         flow.advance(5)
         torch.cuda.synchronize()

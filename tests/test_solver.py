@@ -21,8 +21,8 @@ def small(**kw):
     return S.Config(**base)
 
 
-def random_flow(cfg, batch=1, seed=0, amp=0.2, dtype=F64):
-    f = S.Channel(cfg, batch=batch, dtype=dtype)
+def random_flow(cfg, batch=1, seed=0, amp=0.2, dtype=F64, big=None):
+    f = S.Channel(cfg, batch=batch, dtype=dtype, big=big)
     f.init_laminar(noise=amp, vortices=amp, seed=seed)
     return f
 
@@ -135,8 +135,8 @@ def test_poisson_float32_accuracy_on_stretched_grid(method):
 
 @pytest.mark.parametrize("dtype,compiled,tol", [(F64, False, 1e-13), (torch.float32, False, 2e-6),
                                                (torch.float32, True, 2e-6)])
-def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, tol):
-    """INV_ON_THE_FLY: the eig solve's 1/(lam + lxy) made in the division kernel gives the
+def test_poisson_inverse_on_the_fly_equals_stored(dtype, compiled, tol):
+    """on_the_fly (big flows): the eig solve's 1/(lam + lxy) made in the division kernel gives the
     stored inverse's solution (paper z-grid, float32 against float64), the null mode included:
     the solution keeps zero volume mean."""
     cfg = S.Config(**{**S.Config.preset("paper").__dict__, "nx": 16, "ny": 8})
@@ -145,8 +145,7 @@ def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, 
     f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64, generator=gen)
     f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 128)
     ref = S.Poisson(g, "cpu", F64, "eig").solve(f)
-    monkeypatch.setattr(S, "INV_ON_THE_FLY", True)
-    ps = S.Poisson(g, "cpu", dtype, "eig", compiled=compiled)
+    ps = S.Poisson(g, "cpu", dtype, "eig", compiled=compiled, on_the_fly=True)
     assert ps.on_the_fly and not hasattr(ps, "inv")
     p = ps.solve(f.to(dtype)).double()
     assert float((p - ref).abs().max() / ref.abs().max()) < tol
@@ -256,17 +255,16 @@ def test_batch_member_equals_single_run():
         assert torch.allclose(getattr(fb, k)[1], getattr(f1, k)[0], atol=1e-13, rtol=0), k
 
 
-@pytest.mark.parametrize("cn,comp,in_place", [("dense", False, False), ("dense", False, True), ("sweep", False, False),
-                                              ("sweep", False, True), ("sweep", True, True)])   # compiled: the CUDA default
-def test_flow_chunk_slabs_equal_the_whole_batch(monkeypatch, cn, comp, in_place):
+@pytest.mark.parametrize("cn,comp,big", [("dense", False, False), ("dense", False, True), ("sweep", False, False),
+                                         ("sweep", False, True), ("sweep", True, True)])   # compiled: the CUDA default
+def test_flow_chunk_slabs_equal_the_whole_batch(cn, comp, big):
     """Stepping the batch in slabs of flow_chunk flows (3 = 2 + 1 and 1 + 1 + 1) computes the
-    vectorised batch's flow and scalars, with the RHS returned or written in place; also
+    vectorised batch's flow and scalars, with the RHS returned or (big) written in place; also
     through the compiled passes (the slabs are views at storage offsets, as on CUDA)."""
-    monkeypatch.setattr(S, "RHS_IN_PLACE", in_place)
     out = []
-    for chunk in (0, 2, 1):
-        f = random_flow(small(cn_solve=cn, flow_chunk=chunk, compile=comp), batch=3, seed=6)
-        assert f.chunk == (3 if chunk == 0 else chunk)
+    for chunk in (3, 2, 1):
+        f = random_flow(small(cn_solve=cn, flow_chunk=chunk, compile=comp), batch=3, seed=6, big=big)
+        assert f.chunk == chunk and f.rhs_in_place == big
         f.set_wall_velocity(random_wall(f.cfg, batch=3))
         f.advance(4)
         out.append([getattr(f, k).clone() for k in "uvwp"] + [f.pop_log()["dpdx"], f._ub.clone()])
@@ -278,17 +276,18 @@ def test_flow_chunk_slabs_equal_the_whole_batch(monkeypatch, cn, comp, in_place)
 
 
 def test_auto_choices_for_big_flows():
-    """flow_chunk = 0, RHS_IN_PLACE = INV_ON_THE_FLY = FIELD_ARENA = None: one flow at a time,
-    the RHS in place, the inverse eigenvalues on the fly and the fields in one allocation only
-    for flows of >= BIG_FLOW_POINTS on CUDA; a CPU channel keeps the vectorised batch, the
-    stored inverse and separate fields."""
+    """flow_chunk = 0 and big = None: one flow at a time, the RHS in place, the inverse
+    eigenvalues on the fly and the fields in one allocation only for flows of >= BIG_FLOW_POINTS
+    on CUDA; a CPU channel keeps the vectorised batch, the stored inverse and separate fields,
+    and big=True forces the big-flow layout on it."""
     paper, mfu = S.Config.preset("paper"), S.Config.preset("mfu")
     assert S.big_flow(paper, "cuda") and not S.big_flow(mfu, "cuda") and not S.big_flow(paper, "cpu")
-    f = S.Channel(small(), batch=3)
-    assert S.RHS_IN_PLACE is None and S.INV_ON_THE_FLY is None and S.FIELD_ARENA is None
     assert S.Config().flow_chunk == 0
-    assert f.chunk == 3 and not f.rhs_in_place and not f.poisson.on_the_fly
-    assert len({a.untyped_storage().data_ptr() for a in (f.u, f.v, f.w, f.p)}) == 4   # no arena
+    for big in (None, True):
+        f = S.Channel(small(), batch=3, big=big)
+        on = big is True
+        assert f.big == on and f.chunk == (1 if on else 3) and f.rhs_in_place == on and f.poisson.on_the_fly == on
+        assert len({a.untyped_storage().data_ptr() for a in (f.u, f.v, f.w, f.p)}) == (1 if on else 4)   # arena
     assert S.Channel(small(flow_chunk=5), batch=3).chunk == 3
 
 
@@ -305,18 +304,17 @@ def test_solver_sets_small_cublas_workspaces_unless_the_user_did():
         assert out.stdout.strip() == want
 
 
-def test_field_arena_views_one_allocation(monkeypatch):
-    """FIELD_ARENA: u, v, w, p are views of one allocation and the in-place RHS of another
+def test_field_arena_views_one_allocation():
+    """The big-flow layout: u, v, w, p are views of one allocation and the in-place RHS of another
     (one slab's size), and the flow is bitwise the one of separate fields."""
-    monkeypatch.setattr(S, "RHS_IN_PLACE", True)
     out = []
-    for arena in (False, True):
-        monkeypatch.setattr(S, "FIELD_ARENA", arena)
-        f = random_flow(small(flow_chunk=2), batch=3, seed=7)
+    for big in (False, True):
+        f = random_flow(small(flow_chunk=2), batch=3, seed=7, big=big)
         ptrs = {a.untyped_storage().data_ptr() for a in (f.u, f.v, f.w, f.p)}
-        rptrs = {a.untyped_storage().data_ptr() for a in f._r}
-        assert (len(ptrs), len(rptrs)) == ((1, 1) if arena else (4, 3))
-        assert f._r[0].shape[0] == 2 and all(a.is_contiguous() for a in (f.u, f.v, f.w, f.p, *f._r))
+        assert len(ptrs) == (1 if big else 4) and all(a.is_contiguous() for a in (f.u, f.v, f.w, f.p))
+        if big:
+            assert len({a.untyped_storage().data_ptr() for a in f._r}) == 1
+            assert f._r[0].shape[0] == 2 and all(a.is_contiguous() for a in f._r)
         f.set_wall_velocity(random_wall(f.cfg, batch=3))
         f.advance(4)
         out.append([getattr(f, k).clone() for k in "uvwp"] + [f.pop_log()["dpdx"]])
@@ -574,25 +572,20 @@ def test_compiled_path_equals_eager(cn, poisson):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
 
-@pytest.mark.parametrize("switch,values,cn", [("RHS_IN_PLACE", (True, False), "sweep"),
-                                              ("INV_ON_THE_FLY", (False, True), "dense"),
-                                              ("FIELD_ARENA", (False, True), "sweep")])
-def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values, cn):
-    """The GPU kernel-layout switches compute the same flow: the new RHS returned or written
-    over the previous (RHS_IN_PLACE), the eig Poisson's inverse eigenvalues made on the fly (INV_ON_THE_FLY;
-    eager only, the compiled runs take the sweep Poisson), the fields as views of one
-    allocation (FIELD_ARENA). Bitwise in eager code, to round-off through the
-    compiled passes (the CN after the predictor, as on CUDA; the Poisson sweep)."""
-    cfg = small(nz=16, dt=0.0085, cn_solve=cn)
+@pytest.mark.parametrize("cn,poisson", [("sweep", "eig"), ("dense", "auto")])
+def test_big_flow_layout_keeps_the_flow(cn, poisson):
+    """The big-flow layout (the new RHS written over the previous, the eig Poisson's inverse
+    eigenvalues made on the fly, the fields as views of one allocation, slabs of one flow)
+    computes the same flow as the small-flow one: bitwise in eager code, to round-off through
+    the compiled passes (sweep CN + eig Poisson: the float32 CUDA path of the paper grid)."""
+    cfg = small(nz=16, dt=0.0085, cn_solve=cn, poisson=poisson)
     for comp in (False, True):
         out = []
-        for on in values:
-            monkeypatch.setattr(S, switch, on)
-            f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=4)
+        for big in (False, True):
+            f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=4, big=big)
             f.set_wall_velocity(random_wall(cfg, batch=2))
             f.advance(3)
             out.append((f.u.clone(), f.pop_log()["dpdx"]))
-        assert not comp or f.poisson_mode == "sweep"
         for a, b in zip(*out):
             err = float((a - b).abs().max())
             assert err == 0.0 if not comp else err < 1e-12 * max(1.0, float(b.abs().max())), err
@@ -637,14 +630,13 @@ def test_time_integration_converges_at_second_order_or_better():
     assert e[0] / e[1] > 4.0 and e[1] / e[2] > 3.8, e
 
 
-def test_no_rhs_is_held_between_steps(monkeypatch):
+def test_no_rhs_is_held_between_steps():
     """The next step's first substep (rho = 0) does not read the previous RHS, so a step
-    releases them (3 fields of live memory); with RHS_IN_PLACE the buffers persist by design."""
-    for in_place in (False, True):
-        monkeypatch.setattr(S, "RHS_IN_PLACE", in_place)
-        f = random_flow(small(nz=8), batch=1, seed=1)
+    releases them (3 fields of live memory); written in place (big) the buffers persist by design."""
+    for big in (False, True):
+        f = random_flow(small(nz=8), batch=1, seed=1, big=big)
         f.advance(2)
-        assert all((r is None) != in_place for r in f._r)
+        assert all((r is None) != big for r in f._r)
 
 
 # 20 fp64 CPU steps of the demo grid from data/demo_field.h5 (default Config): the values the
