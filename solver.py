@@ -401,13 +401,39 @@ def _ym(a):
 # ----------------------------------------------------------------------------------
 # Momentum: symmetry-preserving advection and diffusion (CaNS mom.f90, *_a_vv / *_d)
 # ----------------------------------------------------------------------------------
-def momentum_rhs(u, v, w, ww, c, explicit_z: bool):
+@dataclass(frozen=True, eq=False)
+class Stencil:
+    """The grid's coefficients in the stencils (CaNS's dxi, dyi, dzci, dzfi, ...): floats, and
+    z-profiles (Nz, 1, 1) in the working dtype that broadcast against (B, Nz, Ny, Nx) fields."""
+    dxi: float
+    dyi: float
+    nu: float
+    dzfi: torch.Tensor          # 1/dzf_k, the cell widths
+    dzci: torch.Tensor          # 1/dzc_k, centre k to centre k+1 (the last to its mirrored ghost)
+    dzci_m: torch.Tensor        # 1/dzc_k-1 (at k = 0: to the wall's mirrored ghost centre)
+    dzfi_p: torch.Tensor        # 1/dzf_k+1 (the last cell's own)
+    # dzf_k/dzc_k and dzf_k+1/dzc_k (they sum to 2): with the 0.25 of the VV fluxes, the
+    # volume-weighted face average of u, v times the x- or y-average of w
+    rdzm: torch.Tensor
+    rdzp: torch.Tensor
+    wmask: torch.Tensor         # 1 on the faces 1..Nz-1, 0 on the symmetry face (w = 0 there)
+
+    @staticmethod
+    def of(g: "Grid", device, dtype) -> "Stencil":
+        col = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), device=device).to(dtype).view(-1, 1, 1)
+        dzf_next = np.append(g.dzf[1:], g.dzf[-1])
+        return Stencil(dxi=1.0 / g.dx, dyi=1.0 / g.dy, nu=g.cfg.nu, dzfi=col(1 / g.dzf), dzci=col(1 / g.dzc),
+                       dzci_m=col(np.concatenate([[1 / g.dzc_wall], 1 / g.dzc[:-1]])), dzfi_p=col(1 / dzf_next),
+                       rdzm=col(g.dzf / g.dzc), rdzp=col(dzf_next / g.dzc),
+                       wmask=col(np.r_[np.ones(g.cfg.nz - 1), 0.0]))
+
+
+def momentum_rhs(u, v, w, ww, c: Stencil, explicit_z: bool):
     """Explicit right-hand sides (advection + x/y diffusion [+ z diffusion]) and the
     wall-normal diffusion of the current fields, returned separately for Crank-Nicolson.
-
-    c: dict of coefficient tensors shaped (Nz,1,1). Returns (ru, rv, rw, du, dv, dw)."""
-    dxi, dyi, nu = c["dxi"], c["dyi"], c["nu"]
-    dzfi, dzci, dzci_m = c["dzfi"], c["dzci"], c["dzci_m"]
+    Returns (ru, rv, rw, du, dv, dw); du, dv, dw are None with explicit_z (then in ru, rv, rw)."""
+    dxi, dyi, nu = c.dxi, c.dyi, c.nu
+    dzfi, dzci, dzci_m = c.dzfi, c.dzci, c.dzci_m
     up, um, vp, vm = _zp_c(u), _zm_c(u), _zp_c(v), _zm_c(v)
     wm = _zm_w(w, ww)
     # u-momentum at (x face, y centre, z centre)
@@ -430,7 +456,7 @@ def momentum_rhs(u, v, w, ww, c, explicit_z: bool):
           + nu * (dxi * dxi * (_xp(v) - 2 * v + _xm(v)) + dyi * dyi * (ypv - 2 * v + ymv)))
     # w-momentum at (x centre, y centre, z face); u, v interpolated to the face with
     # volume weights (CaNS rdzm/rdzp) so the discrete advection stays skew-symmetric
-    rdzm, rdzp = c["rdzm"], c["rdzp"]
+    rdzm, rdzp = c.rdzm, c.rdzp
     uf = rdzm * u + rdzp * up
     vf = rdzm * v + rdzp * vp
     wp = _zp_w(w)
@@ -443,27 +469,34 @@ def momentum_rhs(u, v, w, ww, c, explicit_z: bool):
     # wall-normal diffusion (no-slip ghost at the wall, symmetry at the top)
     du = nu * dzfi * ((up - u) * dzci - (u - um) * dzci_m)
     dv = nu * dzfi * ((vp - v) * dzci - (v - vm) * dzci_m)
-    dw = nu * dzci * ((wp - w) * c["dzfi_p"] - (w - wm) * dzfi)
-    rw = rw * c["wmask"]
-    dw = dw * c["wmask"]                               # the symmetry face stays at w=0
+    dw = nu * dzci * ((wp - w) * c.dzfi_p - (w - wm) * dzfi)
+    rw = rw * c.wmask
+    dw = dw * c.wmask                                  # the symmetry face stays at w=0
     if explicit_z:
         return ru + du, rv + dv, rw + dw, None, None, None
     return ru, rv, rw, du, dv, dw
 
 
-def predictor(u, v, w, p, ru, rv, rw, ruo, rvo, rwo, du, dv, dw, c, f1, f2, f12, half):
-    """u* = u + f1 RHS + f2 RHS_old - f12 grad p + half D_z u, half = f12/2 for Crank-Nicolson
-    (CaNS rk.f90); the implicit half follows as a matmul."""
-    dxi, dyi, dzci = c["dxi"], c["dyi"], c["dzci"]
-    dpz = (_zp_c(p) - p) * dzci                       # zero on the top plane
-    us = u + f1 * ru + f2 * ruo - f12 * dxi * (_xp(p) - p)
-    vs = v + f1 * rv + f2 * rvo - f12 * dyi * (_yp(p) - p)
-    ws = w + f1 * rw + f2 * rwo - f12 * dpz * c["wmask"]
-    if du is not None:
-        us = us + half * du
-        vs = vs + half * dv
-        ws = ws + half * dw
-    return us, vs, ws
+def choose_z_solves(cfg: Config, device, dtype, compiled: bool) -> tuple[str, str]:
+    """(Crank-Nicolson z-solve, Poisson z-solve) of a run, 'auto' resolved to the fastest measured
+    (BENCHMARKS.md). CN: on CUDA compiled, the Thomas sweep in float32 (H100, paper grid, B = 1:
+    1.856 ms/step against 2.118 for the dense GEMM) and the dense GEMM in float64 (3.386 against
+    4.769 for the sweep); compiled on the CPU, the band (mfu fp32: 23 against 59 ms/step dense;
+    on the H100 it is L2-bound, 2b+1 shifted plane loads); eager, the dense GEMM. Poisson:
+    compiled on the CPU, the sweep (mfu fp64, band CN: 31-33 against 33-38 ms/step eig; equal
+    in fp32); else the eigen basis (H100, paper fp32 with the CN sweep: the Poisson sweep cost
+    1.17 ms/step more). 'explicit' CN: no implicit z-solve (cfg.implicit_z False)."""
+    cuda = torch.device(device).type == "cuda"
+    if not cfg.implicit_z:
+        cn = "explicit"
+    elif cfg.cn_solve != "auto":
+        cn = cfg.cn_solve
+    elif compiled:
+        cn = ("sweep" if dtype == torch.float32 else "dense") if cuda else "band"
+    else:
+        cn = "dense"
+    poisson = cfg.poisson if cfg.poisson != "auto" else ("sweep" if compiled and not cuda else "eig")
+    return cn, poisson
 
 
 def band_matrix(M: np.ndarray, b: int) -> np.ndarray:
@@ -551,62 +584,123 @@ def compiled_sweep(options, scale=None):
     return torch.compile(functools.partial(tri_sweep, scale=scale), dynamic=False, options=options or None)
 
 
-def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool,
-                 in_place: bool = False):
-    """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
-    function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
-    ruo, rvo, rwo: the previous substep's right-hand sides (not read in the first substep,
-    rho = 0). in_place: overwrite them with this substep's (one set of RHS buffers lives
-    instead of an old and a new set, 12 B/pt in float32; on the H100 it measured faster on the
-    paper grid, where it is on by default, and slower on the mfu batch: Channel's big).
-    Returns (us, vs, ws, float64 plane sums of u* before the z-solve, the new RHS or None when
-    in place)."""
-    ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
-    ro = (0.0, 0.0, 0.0) if first else (ruo, rvo, rwo)
-    us, vs, ws = predictor(u, v, w, p, ru, rv, rw, *ro, du, dv, dw, c, f1, f2, f12, half)
+@dataclass(frozen=True, eq=False)
+class Substep:
+    """The coefficients and z-operators of one RK3 substep (substeps() builds the three). The
+    coefficients are 0-d tensors, not Python floats, so that one compiled graph serves all three
+    substeps instead of a specialisation each."""
+    f1: torch.Tensor            # gamma dt: the weight of this substep's right-hand side
+    f2: torch.Tensor            # rho dt: the previous substep's
+    f12: torch.Tensor           # (gamma + rho) dt: the pressure gradient's and the projection's
+    f12i: torch.Tensor          # 1 / f12
+    half: torch.Tensor          # f12 / 2: the explicit half of Crank-Nicolson (0 with explicit z)
+    cdiff: torch.Tensor         # nu f12 / 2: the diffusion of phi in the pressure update
+    gu: torch.Tensor            # M 1, (Nz, 1, 1): u after the z-solve of a unit uniform increment
+    gw: torch.Tensor            # cdiff M b, (Nz, 1, 1): the wall velocity's share of w after the z-solve
+    wbulk: torch.Tensor         # (Nz,) float64: U_b after the z-solve from the plane sums of u* before it
+    gu_bulk: float              # U_b of gu
+    first: bool                 # rho = 0: the previous right-hand side is not read
+    zsolve: str                 # the Crank-Nicolson z-solve: 'band', 'dense', 'sweep' or 'explicit' (none)
+    # its operators for u, v (cu) and for w (cw): band, the diagonals (2b+1, Nz, 1, 1) of the
+    # truncated inverse; dense, the inverse M (Nz, Nz); sweep, the Thomas factors (lo, cp, deni),
+    # each (Nz, 1, 1); explicit, None
+    cu: typing.Any
+    cw: typing.Any
+
+
+def substeps(g: "Grid", zsolve: str, device, dtype) -> tuple[list[Substep], int | None]:
+    """The three substeps of RK3 with the Crank-Nicolson z-solve `zsolve`, and the band's
+    half-width (None unless zsolve is 'band'). Per substep, M = (I - cdiff A)^-1 is the implicit
+    operator (A: D_zz of u, v at the centres with the no-slip ghost, of w at the faces with
+    w = w_w at the wall: D_zz w = A w + b w_w)."""
+    cfg, n = g.cfg, g.cfg.nz
+    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), device=device).to(dtype)
+    col = lambda a: t(a).view(-1, 1, 1)
+    Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
+    implicit = zsolve != "explicit"
+    cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if implicit else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
+    Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
+    band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) if zsolve == "band" else None
+    out = []
+    for (gam, rho), cd, (Mu, Mw) in zip(zip(RK_GAMMA, RK_RHO), cds, Ms):
+        f12 = (gam + rho) * cfg.dt
+        cu = cw = None
+        if zsolve == "band":
+            # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
+            keep = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= band
+            Mu, Mw = np.where(keep, Mu, 0.0), np.where(keep, Mw, 0.0)
+            cu, cw = (t(C).view(*C.shape, 1, 1) for C in (band_matrix(Mu, band), band_matrix(Mw, band)))
+        elif zsolve == "dense":
+            cu, cw = t(Mu), t(Mw)
+        elif zsolve == "sweep":
+            cu, cw = (tuple(col(x) for x in thomas_factors(np.eye(n) - cd * A)) for A in (Au, Aw))
+        gu = Mu.sum(axis=1)
+        out.append(Substep(
+            f1=t(gam * cfg.dt), f2=t(rho * cfg.dt), f12=t(f12), f12i=t(1.0 / f12),
+            half=t(0.5 * f12 if implicit else 0.0), cdiff=t(cd), gu=col(gu), gw=col(cd * Mw @ bw),
+            wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=device),
+            gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), zsolve=zsolve, cu=cu, cw=cw))
+    return out, band
+
+
+def rk_predictor(u, v, w, p, ww, r, c: Stencil, s: Substep, in_place: bool = False):
+    """The predictor of one RK3 substep (CaNS rk.f90),
+        u* = u + f1 RHS + f2 RHS_old - f12 grad p + half D_z u,
+    RHS the explicit terms and D_z u the wall-normal diffusion, whose other half the implicit
+    z-solve takes: the band solve here, the dense and sweep solves after it. One function, so
+    that the compiler fuses it and D_z u never reaches memory. r: the previous substep's RHS
+    (not read in the first substep, rho = 0); in_place: overwrite r with this substep's (one set
+    of RHS buffers lives instead of an old and a new set). Returns (u*, v*, w*, the float64
+    plane sums of u* before the z-solve, the new RHS or None when in place)."""
+    explicit = s.zsolve == "explicit"
+    ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit)
+    ruo, rvo, rwo = (0.0, 0.0, 0.0) if s.first else r
+    dpz = (_zp_c(p) - p) * c.dzci                     # zero on the top plane
+    us = u + s.f1 * ru + s.f2 * ruo - s.f12 * c.dxi * (_xp(p) - p)
+    vs = v + s.f1 * rv + s.f2 * rvo - s.f12 * c.dyi * (_yp(p) - p)
+    ws = w + s.f1 * rw + s.f2 * rwo - s.f12 * dpz * c.wmask
+    if not explicit:
+        us = us + s.half * du
+        vs = vs + s.half * dv
+        ws = ws + s.half * dw
     rhs = (ru, rv, rw)
     if in_place:
-        ruo.copy_(ru)
-        rvo.copy_(rv)
-        rwo.copy_(rw)
+        for old, new in zip(r, rhs):
+            old.copy_(new)
         rhs = None
-    # for U_b, float64 accumulation
-    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)
-    if cn is not None:                                   # ("band", Cu, Cw, g_w)
-        _, Cu, Cw, gw = cn
-        us, vs = apply_band(Cu, us), apply_band(Cu, vs)
-        ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
+    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)   # for U_b, float64 accumulation
+    if s.zsolve == "band":
+        us, vs = apply_band(s.cu, us), apply_band(s.cu, vs)
+        ws = apply_band(s.cw, ws) + s.gw * ww.unsqueeze(1)
     return us, vs, ws, us_sum, rhs
 
 
-def divergence(u, v, w, ww, c, scale=1.0, gw=None):
+def divergence(u, v, w, ww, c: Stencil, scale=1.0, gw=None):
     """Discrete divergence at cell centres (CaNS fillps.f90), times scale; gw: w += gw*w_w
     first (the implicit solve's wall term, fused here rather than given its own pass)."""
     if gw is not None:
         w = w + gw * ww.unsqueeze(1)
-    return (c["dxi"] * (u - _xm(u)) + c["dyi"] * (v - _ym(v))
-            + c["dzfi"] * (w - _zm_w(w, ww))) * scale
+    return (c.dxi * (u - _xm(u)) + c.dyi * (v - _ym(v)) + c.dzfi * (w - _zm_w(w, ww))) * scale
 
 
-def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: bool = True, gw=None, ww=None):
-    """Projection u = u* - f12 grad(phi), the uniform body force's velocity increment
-    forcing*g_u(z), and the pressure update p += phi - (nu f12/2) D_z phi (CaNS
+def correct(u, v, w, p, phi, ww, force, c: Stencil, s: Substep, star=None):
+    """The projection u = u* - f12 grad(phi), the uniform body force's velocity increment
+    force g_u(z) (force: (B,)), and the pressure update p += phi - cdiff D_z phi (CaNS
     correc.f90, updatep.f90), written in place into u, v, w, p (the state buffers: no copies,
-    and a CUDA graph's outputs are its inputs). gw, ww: ws += gw*ww first, as in divergence.
-    us = vs = ws = None: u* is in u, v, w already (each point is read before it is written)."""
-    dxi, dyi, dzci, dzfi = c["dxi"], c["dyi"], c["dzci"], c["dzfi"]
-    if us is None:
-        us, vs, ws = u, v, w
-    if gw is not None:
-        ws = ws + gw * ww.unsqueeze(1)
+    and a CUDA graph's outputs are its inputs). star: (u*, v*, w*), or None when u* is in u, v, w
+    already (each point is read before it is written). After the dense or sweep z-solve w*
+    lacks g_w w_w, added here as in divergence."""
+    us, vs, ws = (u, v, w) if star is None else star
+    if s.zsolve in ("dense", "sweep"):
+        ws = ws + s.gw * ww.unsqueeze(1)
     dphz = _zp_c(phi) - phi                            # zero on the top plane
-    un = us - f12 * dxi * (_xp(phi) - phi) + forcing.view(-1, 1, 1, 1) * gu
-    vn = vs - f12 * dyi * (_yp(phi) - phi)
-    wn = ws - f12 * dzci * dphz * c["wmask"]
-    if implicit:
-        flux = dphz * dzci                            # zero flux at the wall and the top
-        lap = dzfi * (flux - _zm_0(flux))
-        pn = p + phi - cdiff * lap
+    un = us - s.f12 * c.dxi * (_xp(phi) - phi) + force.view(-1, 1, 1, 1) * s.gu
+    vn = vs - s.f12 * c.dyi * (_yp(phi) - phi)
+    wn = ws - s.f12 * c.dzci * dphz * c.wmask
+    if s.zsolve != "explicit":
+        flux = dphz * c.dzci                           # zero flux at the wall and the top
+        lap = c.dzfi * (flux - _zm_0(flux))
+        pn = p + phi - s.cdiff * lap
     else:
         pn = p + phi
     u.copy_(un)
@@ -620,9 +714,9 @@ def plane_sums(u):
     return u.sum(dim=(-2, -1), dtype=torch.float64)
 
 
-def max_speed(u, v, w, c):
+def max_speed(u, v, w, c: Stencil):
     """max of |u|/dx + |v|/dy + |w|/dz per flow (the convective CFL / dt)."""
-    return (u.abs() * c["dxi"] + v.abs() * c["dyi"] + w.abs() * c["dzci"]).amax(dim=(1, 2, 3))
+    return (u.abs() * c.dxi + v.abs() * c.dyi + w.abs() * c.dzci).amax(dim=(1, 2, 3))
 
 
 def zmatmul(M, a, out=None):
@@ -816,72 +910,13 @@ class Channel:
         on_cuda = self.device.type == "cuda"
         self.use_compile = on_cuda if cfg.compile is None else cfg.compile
         self.use_graph = on_cuda if cfg.cuda_graph is None else (cfg.cuda_graph and on_cuda)
-        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), device=self.device).to(dtype)
-        col = lambda a: t(a).view(-1, 1, 1)
         n = cfg.nz
-        dzf_next = np.append(g.dzf[1:], g.dzf[-1])
-        self.c = dict(
-            dxi=1.0 / g.dx, dyi=1.0 / g.dy, nu=cfg.nu,
-            dzfi=col(1 / g.dzf), dzci=col(1 / g.dzc),
-            dzci_m=col(np.concatenate([[1 / g.dzc_wall], 1 / g.dzc[:-1]])),
-            dzfi_p=col(1 / dzf_next),
-            # dzf_k/dzc_k and dzf_k+1/dzc_k (they sum to 2): with the 0.25 of the VV fluxes,
-            # the volume-weighted face average of u, v times the x- or y-average of w
-            rdzm=col(g.dzf / g.dzc), rdzp=col(dzf_next / g.dzc),
-            wmask=col(np.r_[np.ones(n - 1), 0.0]),
-        )
+        self.c = Stencil.of(g, self.device, dtype)
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        # 'auto': what measured fastest. CN: the band for compiled CPU runs, the compiled sweep for
-        # compiled float32 CUDA runs, the dense GEMM elsewhere (below). Poisson: the compiled
-        # Thomas sweep on the CPU (2 threads, mfu, band CN, interleaved runs: 31-33 vs 33-38
-        # ms/step fp64, equal in fp32), the eigen basis elsewhere (H100, paper fp32 B = 1 with
-        # the CN sweep: the Poisson sweep cost 1.17 ms/step more)
-        compiled_cuda = self.use_compile and on_cuda
-        self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
-            ("sweep" if self.use_compile and not on_cuda else "eig")
+        self.cn_mode, self.poisson_mode = choose_z_solves(cfg, self.device, dtype, self.use_compile)
         self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
                                on_the_fly=self.big)
-        # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
-        # and the wall-velocity profile g_w = c M b for w
-        Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
-        cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
-        Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
-        # the band measured faster on the compiled CPU (23 vs 59 ms/step fp32 mfu) but is L2-bound
-        # on the H100 (2b+1 shifted plane loads). On the H100 (paper grid, B = 1), the compiled
-        # Thomas sweep in float32: 1.856-1.858 ms/step against 2.118 for the dense GEMM; in
-        # float64 the dense GEMM: 3.386 against 4.769 for the sweep (two machines)
-        sweep32 = compiled_cuda and dtype == torch.float32
-        auto = "sweep" if sweep32 else ("band" if self.use_compile and not compiled_cuda else "dense")
-        mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
-        self.cn_mode = mode if cfg.implicit_z else "explicit"
-        self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) \
-            if self.cn_mode == "band" else None
-        self.rk = []
-        for (gam, rho), cd, (Mu, Mw) in zip(zip(RK_GAMMA, RK_RHO), cds, Ms):
-            f12 = (gam + rho) * cfg.dt
-            if self.cn_band is not None:
-                # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
-                keep = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= self.cn_band
-                Mu, Mw = np.where(keep, Mu, 0.0), np.where(keep, Mw, 0.0)
-                Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
-            gu = Mu.sum(axis=1)
-            # the coefficients are 0-d tensors, not Python floats, so one compiled graph
-            # serves all three substeps instead of one specialisation each
-            s = dict(
-                f1=t(gam * cfg.dt), f2=t(rho * cfg.dt), f12=t(f12), f12i=t(1.0 / f12),
-                half=t(0.5 * f12 if cfg.implicit_z else 0.0), cdiff=t(cd),
-                Mu=t(Mu), Mw=t(Mw), gu=col(gu), gw=col(cd * Mw @ bw),
-                wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=self.device),
-                gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), cn=None)
-            if self.cn_band is not None:
-                s["cn"] = ("band", t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
-            elif self.cn_mode == "sweep":
-                # not fused into the predictor: its own compiled kernel (one graph serves u, v,
-                # w and the three substeps), so the ~2 Nz-statement sweep is compiled once and
-                # reads a materialised u* plane by plane instead of inlining the predictor's stencil
-                co = lambda T: tuple(col(x) for x in thomas_factors(T))
-                s["sweep"] = (co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw))
-            self.rk.append(s)
+        self.rk, self.cn_band = substeps(g, self.cn_mode, self.device, dtype)
         shape = (batch, n, cfg.ny, cfg.nx)
         # k zeroed fields of b flows; big: views of one allocation (the caching allocator rounds a
         # segment of > 10 MiB up to 2 MiB)
@@ -959,9 +994,10 @@ class Channel:
         """Make (u, v, w) discretely divergence-free (pressure untouched)."""
         phi = self.poisson.solve(divergence(self.u, self.v, self.w, self.ww, self.c))
         z = torch.zeros(self.B, device=self.device, dtype=self.dtype)
-        # in place (the buffers may be graph inputs); the pressure update goes to a scratch copy
-        correct(self.u, self.v, self.w, self.p.clone(), phi, 0.0, z, self.c, 1.0, 0.0,
-                self.u, self.v, self.w, implicit=False)
+        # the correction with f12 = 1, no force and no diffusion of phi, in place (the buffers
+        # may be graph inputs); the pressure update goes to a scratch copy
+        s = dataclasses.replace(self.rk[0], f12=1.0, gu=0.0, zsolve="explicit")
+        correct(self.u, self.v, self.w, self.p.clone(), phi, self.ww, z, self.c, s)
         self.refresh()
 
     def _hold_bulk(self):
@@ -990,7 +1026,7 @@ class Channel:
         self.ww.copy_(ww - mean.to(self.dtype).view(-1, 1, 1))
 
     # ---- time stepping ----------------------------------------------------------------
-    def _substep(self, s, st):
+    def _substep(self, s: Substep, st):
         """One RK3 substep of the flows in `st` (views of a slab of the batch), in place in the
         state; st.r: the RHS carried to the next substep. Returns the bulk increment f12*F
         (float64, (flows,)) that counts as pressure gradient."""
@@ -1004,47 +1040,42 @@ class Channel:
         cans = cfg.forcing == "cans"
         if cans:                                         # the wall plane's mean, before u* may overwrite u
             u0 = u[:, 0].mean(dim=(-2, -1), dtype=torch.float64)
-        us, vs, ws, us_sum, rhs = self._pred(u, v, w, p, ww, *st.r, c, s["f1"], s["f2"], s["f12"], s["half"],
-                                             s["cn"], not cfg.implicit_z, s["first"], self.rhs_in_place)
+        us, vs, ws, us_sum, rhs = self._pred(u, v, w, p, ww, st.r, c, s, self.rhs_in_place)
         if rhs is not None:
             st.r = rhs                                   # the previous set is freed here
         # U_b after the implicit solve, from the plane means before it (M acts in z only):
         # float64 and free of the solve's float32 rounding (elementwise products and sums:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
-        ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
-        gw = None
-        if cfg.implicit_z and s["cn"] is None:
-            if self.cn_mode == "sweep":
-                su, sw = s["sweep"]
-                # one at a time, so each input is freed before the next output is allocated
-                us = self._cnz(us, *su)
-                vs = self._cnz(vs, *su)
-                ws = self._cnz(ws, *sw)
-            else:                                        # the dense GEMMs
-                # the state's u, v, w are dead from the predictor to the correction, which
-                # writes them without reading them: the GEMMs write u* there, so u*, v*, w* hold
-                # no buffers of their own through the Poisson phase (3 fields: 12 B/pt in fp32)
-                us = zmatmul(s["Mu"], us, u)
-                vs = zmatmul(s["Mu"], vs, v)
-                ws = zmatmul(s["Mw"], ws, w)
-            gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
+        ub = (us_sum * s.wbulk).sum(-1) / (cfg.nx * cfg.ny)
+        if s.zsolve == "sweep":
+            # one at a time, so each input is freed before the next output is allocated
+            us = self._cnz(us, *s.cu)
+            vs = self._cnz(vs, *s.cu)
+            ws = self._cnz(ws, *s.cw)
+        elif s.zsolve == "dense":
+            # the state's u, v, w are dead from the predictor to the correction, which writes
+            # them without reading them: the GEMMs write u* there, so u*, v*, w* hold no buffers
+            # of their own through the Poisson phase (3 fields: 12 B/pt in fp32)
+            us = zmatmul(s.cu, us, u)
+            vs = zmatmul(s.cu, vs, v)
+            ws = zmatmul(s.cw, ws, w)
+        # after these two z-solves w* lacks g_w w_w, fused into the next two passes
+        gw = s.gw if s.zsolve in ("dense", "sweep") else None
         if cans:
             # CaNS: f = 1 - <u*>, u* with the whole explicit z-diffusion D u, i.e. the predictor's u*
             # (which holds half of it) plus the other half; the volume mean of D u is the wall term
             # -2 nu <u_0> / (dzf_0 H) (the interior fluxes cancel, the symmetry plane has none)
             ubs = (us_sum * self.dzf64).sum(-1) / (cfg.nx * cfg.ny * cfg.lz)
-            inc = 1.0 - (ubs - s["half"].double() * (2 * cfg.nu / (self.grid.dzf[0] * cfg.lz)) * u0)
+            inc = 1.0 - (ubs - s.half.double() * (2 * cfg.nu / (self.grid.dzf[0] * cfg.lz)) * u0)
         else:
             # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
-            inc = (1.0 - ub) / s["gu_bulk"]              # = f12 F
+            inc = (1.0 - ub) / s.gu_bulk                 # = f12 F
         # without u* in the state, the state's u is dead until the correction: the Poisson's scratch
-        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw), overwrite=True,
+        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s.f12i, gw), overwrite=True,
                                  scratch=None if us is u else u)
-        if us is u:                                      # u* in the state: the correction updates it in place
-            us = vs = ws = None
-        self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w,
-                   cfg.implicit_z, gw, ww)
-        del us, vs, ws, phi
+        star = None if us is u else (us, vs, ws)         # u* in the state: the correction updates it in place
+        self._corr(u, v, w, p, phi, ww, inc.to(self.dtype), c, s, star)
+        del us, vs, ws, star, phi
         # U_b of the new state (in place: graph-safe)
         st.ub.copy_(self._bulk(u))
         return inc if cans else inc + defect            # CaNS counts all of f in dp/dx
@@ -1188,15 +1219,15 @@ class Channel:
         (pumping + pressure + advection - dissipation) is dE/dt."""
         c = self.c
         ru, rv, rw, du, dv, dw = momentum_rhs(self.u, self.v, self.w, self.ww, c, False)
-        ra, rva, rwa = momentum_rhs(self.u, self.v, self.w, self.ww, {**c, "nu": 0.0}, False)[:3]
+        ra, rva, rwa = momentum_rhs(self.u, self.v, self.w, self.ww, dataclasses.replace(c, nu=0.0), False)[:3]
         dzc = torch.as_tensor(self.grid.dzc, device=self.device, dtype=torch.float64).clone()
         dzc[-1] = 0.0
         m = lambda a: a.mean(dim=(-2, -1), dtype=torch.float64)
         dot = lambda a, b, cc: (m(self.u * a) + m(self.v * b)) @ self.dzf64 + m(self.w * cc) @ dzc
         adv = dot(ra, rva, rwa) / self.cfg.lz
         diff = dot(ru - ra + du, rv - rva + dv, rw - rwa + dw) / self.cfg.lz
-        dpz = (_zp_c(self.p) - self.p) * c["dzci"]
-        gp = dot(c["dxi"] * (_xp(self.p) - self.p), c["dyi"] * (_yp(self.p) - self.p), dpz * c["wmask"])
+        dpz = (_zp_c(self.p) - self.p) * c.dzci
+        gp = dot(c.dxi * (_xp(self.p) - self.p), c.dyi * (_yp(self.p) - self.p), dpz * c.wmask)
         return dict(advection=adv, pressure=-gp / self.cfg.lz, dissipation=-diff,
                     pumping=-self._scal[:, 0] * self.bulk_velocity())
 

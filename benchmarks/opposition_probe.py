@@ -23,7 +23,7 @@ import solver as S  # noqa: E402
 
 def where_max(flow, b):
     c = flow.c
-    terms = [flow.u[b].abs() * c["dxi"], flow.v[b].abs() * c["dyi"], flow.w[b].abs() * c["dzci"]]
+    terms = [flow.u[b].abs() * c.dxi, flow.v[b].abs() * c.dyi, flow.w[b].abs() * c.dzci]
     tot = terms[0] + terms[1] + terms[2]
     i = int(tot.argmax())
     k = i // (flow.cfg.ny * flow.cfg.nx)
