@@ -255,75 +255,6 @@ def check_faces(zf, nz: int, lz: float, what: str) -> np.ndarray:
     return z
 
 
-def read_grid(path: str, nz: int | None = None, lz: float = 1.0) -> dict:
-    """Read a wall-normal grid: {zf (nz+1 faces), dzf (nz widths), zc (nz centres)}, float64.
-    path: CaNS's grid.bin (stream of dzc, dzf, zc, zf over k = 1..nz; zf[0] = 0 is implicit) or
-    grid.out (text rows 0, zf, zc, dzf, dzc over k = 0..nz+1): dzf and zc as CaNS has them (CaNS
-    sums zf and zc up from the widths, so diff(zf) need not equal its dzf to the last bit);
-    a field file of save_field (.h5, grid/zf and grid/dzf); a .npy or text file of the nz+1 faces
-    (dzf = diff(zf), zc the face midpoints). nz: the expected cell count (None: from the file)."""
-    name = os.path.basename(path)
-    if not os.path.isfile(path):
-        raise SolverError(f"grid file not found: {path}")
-    zc = dzf = None
-    try:
-        if path.endswith(".bin"):
-            raw = np.fromfile(path, dtype=np.float64)
-            n = raw.size // 4 if nz is None else nz
-            if n < 1 or raw.size != 4 * n:
-                raise SolverError(f"grid file {name}: {raw.size} float64 values, expected 4 nz = {4 * n} "
-                                  "(CaNS grid.bin: dzc, dzf, zc, zf over k = 1..nz)")
-            dzf, zc = raw[n:2 * n].copy(), raw[2 * n:3 * n].copy()
-            zf = np.concatenate([[0.0], raw[3 * n:]])
-        elif path.endswith((".h5", ".hdf5")):
-            import h5py
-            with h5py.File(path, "r") as h:
-                zf = np.asarray(h["grid/zf"], dtype=np.float64)
-                dzf = np.asarray(h["grid/dzf"], dtype=np.float64) if "grid/dzf" in h else None
-                zc = np.asarray(h["grid/zc"], dtype=np.float64) if "grid/zc" in h else None
-        elif path.endswith(".npy"):
-            zf = np.load(path, allow_pickle=False).astype(np.float64)
-        else:
-            a = np.loadtxt(path, dtype=np.float64, ndmin=2)
-            if a.shape[1] == 5:                          # CaNS grid.out, k = 0..nz+1
-                zf, zc, dzf = a[:-1, 1].copy(), a[1:-1, 2].copy(), a[1:-1, 3].copy()
-            elif a.shape[1] == 1 or a.shape[0] == 1:
-                zf = a.reshape(-1)
-            else:
-                raise SolverError(f"grid file {name}: {a.shape[0]}x{a.shape[1]} table; expected one face per "
-                                  "line or CaNS's grid.out (5 columns)")
-    except SolverError:
-        raise
-    except (OSError, KeyError, ValueError, TypeError) as e:
-        raise SolverError(f"unreadable grid file {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
-    if zf.ndim != 1:
-        raise SolverError(f"grid file {name}: expected a one-dimensional list of faces")
-    n = zf.size - 1 if nz is None else nz
-    zf = check_faces(zf, n, lz, f"grid file {name}")
-    for what, a in (("dzf", dzf), ("zc", zc)):
-        if a is not None and a.shape != (n,):
-            raise SolverError(f"grid file {name}: {what} has {a.size} values, expected nz = {n}")
-    if dzf is None:
-        dzf = np.diff(zf)
-    elif not (np.all(dzf > 0) and np.allclose(np.cumsum(dzf), zf[1:], rtol=0, atol=1e-12 * lz)):
-        raise SolverError(f"grid file {name}: cell widths dzf do not add up to the faces zf")
-    if zc is None:
-        zc = 0.5 * (zf[:-1] + zf[1:])
-    elif not np.allclose(zc, 0.5 * (zf[:-1] + zf[1:]), rtol=0, atol=1e-12 * lz):
-        raise SolverError(f"grid file {name}: cell centres zc are not midway between the faces")
-    return dict(zf=zf, dzf=dzf, zc=zc)
-
-
-def write_grid(path: str, grid: "Grid"):
-    """Write a grid as CaNS's grid.bin (dzc, dzf, zc, zf over k = 1..nz, float64 stream), which
-    read_grid (and Config.grid_file) reads back exactly."""
-    def write(tmp):
-        with open(tmp, "wb") as fh:
-            for a in (grid.dzc, grid.dzf, grid.zc, grid.zf[1:]):
-                fh.write(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    atomic_write(path, write)
-
-
 def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
     """Half-channel Poiseuille profile with bulk velocity 1: U = 3(z/H - z^2/(2H^2))."""
     s = z / lz
@@ -477,6 +408,10 @@ def momentum_rhs(u, v, w, ww, c: Stencil, explicit_z: bool):
     return ru, rv, rw, du, dv, dw
 
 
+# ----------------------------------------------------------------------------------
+# z-solves along the wall-normal direction: the Crank-Nicolson and Poisson solves
+# that 'auto' picks (choose_z_solves)
+# ----------------------------------------------------------------------------------
 def choose_z_solves(cfg: Config, device, dtype, compiled: bool) -> tuple[str, str]:
     """(Crank-Nicolson z-solve, Poisson z-solve) of a run, 'auto' resolved to the fastest measured
     (BENCHMARKS.md). CN: on CUDA compiled, the Thomas sweep in float32 (H100, paper grid, B = 1:
@@ -534,6 +469,19 @@ def apply_band(C, a):
     return out
 
 
+def zmatmul(M, a, out=None):
+    """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
+    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a contiguous
+    buffer of a's shape to write into, other than a."""
+    B, n = a.shape[0], a.shape[1]
+    a2 = a.reshape(B, n, -1)
+    if B == 1:
+        r = torch.mm(M, a2[0], out=None if out is None else out.view(n, -1))
+    else:
+        r = torch.bmm(M.expand(B, n, n), a2, out=None if out is None else out.view(B, n, -1))
+    return r.view_as(a) if out is None else out
+
+
 def thomas_sweeps(lo, di, up):
     """LU of a tridiagonal system along axis 0 (lo[0] and up[-1] unused; trailing axes are
     independent systems): returns (den, cp) of the Thomas sweeps
@@ -578,10 +526,147 @@ def tri_sweep(r, lo, cp, deni, scale=None):
     return torch.stack(x, dim=1)
 
 
+def sweep_options(nz: int) -> dict:
+    """inductor options of the compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes,
+    which inductor's default max_fusion_size (64) would cut into many kernels, each boundary a
+    round trip of the sweep's planes through memory. Pointwise autotuning stays on, and its
+    spill threshold is lifted. Inductor scores a launch configuration that spills more than 16
+    registers as infinitely slow. When both of its candidates spill, as a one-pass sweep over
+    Nz planes can, it keeps the first one, untimed: 512 elements on 2 warps, 8 columns a thread
+    (torch 2.13's autotune_to_one_config). Without the lifted threshold the CN sweep measured
+    95 us a field on the H100, as slow as an untuned launch, where a tuned 256-element block ran
+    at 20 us; with it (and tri_sweep's precomputed cp) the float32 CN sweep runs the paper grid
+    at 1.856 ms/step against 2.118 for the dense GEMM (H100, B = 1). Which of the two made the
+    difference is not measured."""
+    return {"max_fusion_size": 8 * nz + 64, "triton.spill_threshold": 1 << 16}
+
+
 def compiled_sweep(options, scale=None):
     """tri_sweep compiled into one kernel: y stays in registers, Nz values per column, so the
     launch configuration decides whether they spill (sweep_options)."""
     return torch.compile(functools.partial(tri_sweep, scale=scale), dynamic=False, options=options or None)
+
+
+# ----------------------------------------------------------------------------------
+# Poisson solver (CaNS solver.f90): FFT in x and y, a z-solve per wavenumber pair
+# ----------------------------------------------------------------------------------
+def spectral_divide(gr, lam, lxy, scale: float):
+    """In place, gr *= scale / (lam_k + lxy_ji), and 0 for the null mode (where the sum is 0):
+    the eig Poisson's division of the spectrum, gr = view_as_real of it (B, Nz, Ny, Nx/2+1, 2)."""
+    den = lam + lxy
+    gr.mul_(torch.where(den == 0, 0.0, scale / den).unsqueeze(-1))
+    return gr
+
+
+class Poisson:
+    """Solves D_xx phi + D_yy phi + D_zz phi = f with periodic x, y and homogeneous
+    Neumann z; the mean (the null space) is set to zero volume-weighted mean.
+
+    'eig': D_zz = V diag(lam) V^-1 (from the symmetric form D^1/2 L D^-1/2), applied as
+    two dense (Nz x Nz) matmuls in physical space around an FFT + pointwise division.
+    'sweep': the tridiagonal (Thomas) solve per wavenumber pair, tri_sweep: compiled, one
+    memory-bound kernel over the wavenumber pairs, a thread per column; eager, a loop over z."""
+
+    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False,
+                 on_the_fly: bool = False):
+        cfg = grid.cfg
+        if method not in ("eig", "sweep"):
+            raise SolverError(f"Poisson method '{method}': choose 'eig' or 'sweep'")
+        self.method, self.nx, self.ny, self.nz = method, cfg.nx, cfg.ny, cfg.nz
+        self.on_the_fly = on_the_fly and method == "eig"
+        kx = np.arange(cfg.nx // 2 + 1)
+        ky = np.fft.fftfreq(cfg.ny, 1.0 / cfg.ny)
+        lx = (2 * np.cos(2 * np.pi * kx / cfg.nx) - 2) / grid.dx ** 2
+        ly = (2 * np.cos(2 * np.pi * ky / cfg.ny) - 2) / grid.dy ** 2
+        lxy = ly[:, None] + lx[None, :]                 # (Ny, Nx/2+1), <= 0
+        A = grid.lap_centre("neumann")
+        rdtype = dtype
+        if method == "eig":
+            d = np.sqrt(grid.dzf)
+            S = (d[:, None] * A) / d[None, :]           # D^1/2 A D^-1/2, symmetric
+            S = 0.5 * (S + S.T)
+            lam, Q = np.linalg.eigh(S)
+            k0 = int(np.argmin(np.abs(lam)))            # the constant (null) mode
+            lam[k0] = 0.0
+            V = Q / d[:, None]                          # D^-1/2 Q
+            Vi = Q.T * d[None, :]                       # Q^T D^1/2
+            self.V = torch.tensor(V, dtype=rdtype, device=device)
+            self.Vi = torch.tensor(Vi, dtype=rdtype, device=device)
+            self.scale = 1.0 / (cfg.nx * cfg.ny)        # the inverse FFT's 1/N, saving it a pass
+            if self.on_the_fly:
+                # the eigenvalues of D_xx + D_yy + D_zz, lam_k + lxy_ji, summed in the division's
+                # compiled kernel instead of stored (a spectrum-sized array: 2 B/pt in float32, a
+                # 14 MiB segment on the paper grid). Both terms are <= 0, so the sum does not
+                # cancel; it is exactly zero only for the null mode (lam[k0], lxy[0, 0] exact zeros)
+                self.lam = torch.tensor(lam, dtype=rdtype, device=device).view(-1, 1, 1)
+                self.lxy = torch.tensor(lxy, dtype=rdtype, device=device)
+                self._divide = torch.compile(spectral_divide, dynamic=False) if compiled else spectral_divide
+            else:
+                den = lam[:, None, None] + lxy[None]
+                den[k0, 0, 0] = 1.0
+                inv = self.scale / den
+                inv[k0, 0, 0] = 0.0                     # null space -> zero volume mean
+                self.inv = torch.tensor(inv, dtype=rdtype, device=device)
+        else:
+            n = cfg.nz
+            lo = np.array([A[k, k - 1] if k > 0 else 0.0 for k in range(n)])
+            up = np.array([A[k, k + 1] if k < n - 1 else 0.0 for k in range(n)])
+            di = np.diag(A)[:, None, None] + lxy[None]
+            lo3 = np.broadcast_to(lo[:, None, None], di.shape).copy()
+            up3 = np.broadcast_to(up[:, None, None], di.shape).copy()
+            # the singular (0,0) mode: pin phi[0] = 0, the mean is removed afterwards
+            di[0, 0, 0], up3[0, 0, 0] = 1.0, 0.0
+            t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
+            self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
+            den, cp = thomas_sweeps(lo3, di, up3)
+            deni = 1.0 / den
+            deni[0, 0, 0] = 0.0                         # the pinned row: phi[0] of the (0,0) mode = 0
+            # coefficients per wavenumber pair, (..., 1) so they broadcast over the real/imaginary
+            # pair of the spectrum's real view
+            scale = 1.0 / (cfg.nx * cfg.ny)             # the inverse FFT's 1/N, folded into the z-solve
+            self._zsolve = compiled_sweep(sweep_options(n), scale) if compiled else \
+                functools.partial(tri_sweep, scale=scale)
+            self._zargs = (t(lo).view(-1, 1, 1, 1), t(cp)[..., None], t(deni)[..., None])
+
+    def solve(self, f, overwrite: bool = False, scratch=None):
+        """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
+        the caller): every field-sized buffer saved is 4-8 bytes per grid point. scratch: a
+        field-sized buffer whose contents are dead (eig: it holds the solve's physical-space
+        intermediate instead of a new buffer; phi never aliases it)."""
+        if self.method == "eig":
+            g = zmatmul(self.Vi, f, out=scratch)
+            # f is not needed again: with overwrite it is the caller's temporary, and Python >= 3.11
+            # hands a call its argument's only reference, so it is freed here. Then two
+            # field-sized buffers are live at once (g and its spectrum, then g and phi), not three.
+            # (It did not change the H100's resident figure: the step's peak lies
+            # elsewhere.)
+            del f
+            gh = torch.fft.rfft2(g)
+            if self.on_the_fly:
+                self._divide(torch.view_as_real(gh), self.lam, self.lxy, self.scale)
+            else:
+                gh.mul_(self.inv)
+            torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=g)   # unscaled: 1/N is in the division
+            del gh
+            return zmatmul(self.V, g)
+        fh = torch.view_as_real(torch.fft.rfft2(f))
+        ph = self._zsolve(fh, *self._zargs)
+        del fh
+        # the (0, 0) mode was pinned at phi[0] = 0: move it to zero volume mean (in place, in
+        # eager code: inside a compiled pass it would cost a copy of the whole spectrum)
+        p00 = ph[:, :, 0, 0, :]
+        p00 -= (p00 * self.wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
+        out = f if overwrite else torch.empty_like(f)
+        # unscaled (norm="forward"): the 1/N is in the z-solve, where cuFFT's backward norm would
+        # cost a multiply pass over the field
+        return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx), norm="forward", out=out)
+
+
+# ----------------------------------------------------------------------------------
+# One RK3 substep (CaNS rk.f90, fillps.f90, correc.f90, updatep.f90)
+# ----------------------------------------------------------------------------------
+RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
+RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -719,131 +804,6 @@ def max_speed(u, v, w, c: Stencil):
     return (u.abs() * c.dxi + v.abs() * c.dyi + w.abs() * c.dzci).amax(dim=(1, 2, 3))
 
 
-def zmatmul(M, a, out=None):
-    """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
-    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a contiguous
-    buffer of a's shape to write into, other than a."""
-    B, n = a.shape[0], a.shape[1]
-    a2 = a.reshape(B, n, -1)
-    if B == 1:
-        r = torch.mm(M, a2[0], out=None if out is None else out.view(n, -1))
-    else:
-        r = torch.bmm(M.expand(B, n, n), a2, out=None if out is None else out.view(B, n, -1))
-    return r.view_as(a) if out is None else out
-
-
-def spectral_divide(gr, lam, lxy, scale: float):
-    """In place, gr *= scale / (lam_k + lxy_ji), and 0 for the null mode (where the sum is 0):
-    the eig Poisson's division of the spectrum, gr = view_as_real of it (B, Nz, Ny, Nx/2+1, 2)."""
-    den = lam + lxy
-    gr.mul_(torch.where(den == 0, 0.0, scale / den).unsqueeze(-1))
-    return gr
-
-
-class Poisson:
-    """Solves D_xx phi + D_yy phi + D_zz phi = f with periodic x, y and homogeneous
-    Neumann z; the mean (the null space) is set to zero volume-weighted mean.
-
-    'eig': D_zz = V diag(lam) V^-1 (from the symmetric form D^1/2 L D^-1/2), applied as
-    two dense (Nz x Nz) matmuls in physical space around an FFT + pointwise division.
-    'sweep': the tridiagonal (Thomas) solve per wavenumber pair, tri_sweep: compiled, one
-    memory-bound kernel over the wavenumber pairs, a thread per column; eager, a loop over z."""
-
-    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False,
-                 on_the_fly: bool = False):
-        cfg = grid.cfg
-        if method not in ("eig", "sweep"):
-            raise SolverError(f"Poisson method '{method}': choose 'eig' or 'sweep'")
-        self.method, self.nx, self.ny, self.nz = method, cfg.nx, cfg.ny, cfg.nz
-        self.on_the_fly = on_the_fly and method == "eig"
-        kx = np.arange(cfg.nx // 2 + 1)
-        ky = np.fft.fftfreq(cfg.ny, 1.0 / cfg.ny)
-        lx = (2 * np.cos(2 * np.pi * kx / cfg.nx) - 2) / grid.dx ** 2
-        ly = (2 * np.cos(2 * np.pi * ky / cfg.ny) - 2) / grid.dy ** 2
-        lxy = ly[:, None] + lx[None, :]                 # (Ny, Nx/2+1), <= 0
-        A = grid.lap_centre("neumann")
-        rdtype = dtype
-        if method == "eig":
-            d = np.sqrt(grid.dzf)
-            S = (d[:, None] * A) / d[None, :]           # D^1/2 A D^-1/2, symmetric
-            S = 0.5 * (S + S.T)
-            lam, Q = np.linalg.eigh(S)
-            k0 = int(np.argmin(np.abs(lam)))            # the constant (null) mode
-            lam[k0] = 0.0
-            V = Q / d[:, None]                          # D^-1/2 Q
-            Vi = Q.T * d[None, :]                       # Q^T D^1/2
-            self.V = torch.tensor(V, dtype=rdtype, device=device)
-            self.Vi = torch.tensor(Vi, dtype=rdtype, device=device)
-            self.scale = 1.0 / (cfg.nx * cfg.ny)        # the inverse FFT's 1/N, saving it a pass
-            if self.on_the_fly:
-                # the eigenvalues of D_xx + D_yy + D_zz, lam_k + lxy_ji, summed in the division's
-                # compiled kernel instead of stored (a spectrum-sized array: 2 B/pt in float32, a
-                # 14 MiB segment on the paper grid). Both terms are <= 0, so the sum does not
-                # cancel; it is exactly zero only for the null mode (lam[k0], lxy[0, 0] exact zeros)
-                self.lam = torch.tensor(lam, dtype=rdtype, device=device).view(-1, 1, 1)
-                self.lxy = torch.tensor(lxy, dtype=rdtype, device=device)
-                self._divide = torch.compile(spectral_divide, dynamic=False) if compiled else spectral_divide
-            else:
-                den = lam[:, None, None] + lxy[None]
-                den[k0, 0, 0] = 1.0
-                inv = self.scale / den
-                inv[k0, 0, 0] = 0.0                     # null space -> zero volume mean
-                self.inv = torch.tensor(inv, dtype=rdtype, device=device)
-        else:
-            n = cfg.nz
-            lo = np.array([A[k, k - 1] if k > 0 else 0.0 for k in range(n)])
-            up = np.array([A[k, k + 1] if k < n - 1 else 0.0 for k in range(n)])
-            di = np.diag(A)[:, None, None] + lxy[None]
-            lo3 = np.broadcast_to(lo[:, None, None], di.shape).copy()
-            up3 = np.broadcast_to(up[:, None, None], di.shape).copy()
-            # the singular (0,0) mode: pin phi[0] = 0, the mean is removed afterwards
-            di[0, 0, 0], up3[0, 0, 0] = 1.0, 0.0
-            t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
-            self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
-            den, cp = thomas_sweeps(lo3, di, up3)
-            deni = 1.0 / den
-            deni[0, 0, 0] = 0.0                         # the pinned row: phi[0] of the (0,0) mode = 0
-            # coefficients per wavenumber pair, (..., 1) so they broadcast over the real/imaginary
-            # pair of the spectrum's real view
-            scale = 1.0 / (cfg.nx * cfg.ny)             # the inverse FFT's 1/N, folded into the z-solve
-            self._zsolve = compiled_sweep(sweep_options(n), scale) if compiled else \
-                functools.partial(tri_sweep, scale=scale)
-            self._zargs = (t(lo).view(-1, 1, 1, 1), t(cp)[..., None], t(deni)[..., None])
-
-    def solve(self, f, overwrite: bool = False, scratch=None):
-        """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
-        the caller): every field-sized buffer saved is 4-8 bytes per grid point. scratch: a
-        field-sized buffer whose contents are dead (eig: it holds the solve's physical-space
-        intermediate instead of a new buffer; phi never aliases it)."""
-        if self.method == "eig":
-            g = zmatmul(self.Vi, f, out=scratch)
-            # f is not needed again: with overwrite it is the caller's temporary, and Python >= 3.11
-            # hands a call its argument's only reference, so it is freed here. Then two
-            # field-sized buffers are live at once (g and its spectrum, then g and phi), not three.
-            # (It did not change the H100's resident figure: the step's peak lies
-            # elsewhere.)
-            del f
-            gh = torch.fft.rfft2(g)
-            if self.on_the_fly:
-                self._divide(torch.view_as_real(gh), self.lam, self.lxy, self.scale)
-            else:
-                gh.mul_(self.inv)
-            torch.fft.irfft2(gh, s=(self.ny, self.nx), norm="forward", out=g)   # unscaled: 1/N is in the division
-            del gh
-            return zmatmul(self.V, g)
-        fh = torch.view_as_real(torch.fft.rfft2(f))
-        ph = self._zsolve(fh, *self._zargs)
-        del fh
-        # the (0, 0) mode was pinned at phi[0] = 0: move it to zero volume mean (in place, in
-        # eager code: inside a compiled pass it would cost a copy of the whole spectrum)
-        p00 = ph[:, :, 0, 0, :]
-        p00 -= (p00 * self.wz.view(1, -1, 1)).sum(dim=1, keepdim=True)
-        out = f if overwrite else torch.empty_like(f)
-        # unscaled (norm="forward"): the 1/N is in the z-solve, where cuFFT's backward norm would
-        # cost a multiply pass over the field
-        return torch.fft.irfft2(torch.view_as_complex(ph), s=(self.ny, self.nx), norm="forward", out=out)
-
-
 # ----------------------------------------------------------------------------------
 # The channel: state, time stepping, flow-rate forcing, sensing, energy terms
 # ----------------------------------------------------------------------------------
@@ -857,23 +817,6 @@ def big_flow(cfg: Config, device) -> bool:
     return torch.device(device).type == "cuda" and cfg.nx * cfg.ny * cfg.nz >= BIG_FLOW_POINTS
 
 
-def sweep_options(nz: int) -> dict:
-    """inductor options of the compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes,
-    which inductor's default max_fusion_size (64) would cut into many kernels, each boundary a
-    round trip of the sweep's planes through memory. Pointwise autotuning stays on, and its
-    spill threshold is lifted. Inductor scores a launch configuration that spills more than 16
-    registers as infinitely slow. When both of its candidates spill, as a one-pass sweep over
-    Nz planes can, it keeps the first one, untimed: 512 elements on 2 warps, 8 columns a thread
-    (torch 2.13's autotune_to_one_config). Without the lifted threshold the CN sweep measured
-    95 us a field on the H100, as slow as an untuned launch, where a tuned 256-element block ran
-    at 20 us; with it (and tri_sweep's precomputed cp) the float32 CN sweep runs the paper grid
-    at 1.856 ms/step against 2.118 for the dense GEMM (H100, B = 1). Which of the two made the
-    difference is not measured."""
-    return {"max_fusion_size": 8 * nz + 64, "triton.spill_threshold": 1 << 16}
-
-
-RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
-RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
 SCALARS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "cfl")
 HEALTH_EVERY = 50   # advance() checks the steps' scalars in groups of at most this many (on the device)
 
@@ -1334,7 +1277,7 @@ class Statistics:
 
 
 # ----------------------------------------------------------------------------------
-# I/O: HDF5 restart files (+ XDMF sidecar) and CaNS binary restart files
+# I/O: HDF5 restart files (+ XDMF sidecar), grid files, CaNS binary restart files
 # ----------------------------------------------------------------------------------
 def atomic_write(path, write, fsync: bool = False):
     """Write the file at `path` whole or not at all: write(tmp) writes it under the temporary name
@@ -1452,6 +1395,75 @@ def load_field(path: str) -> dict:
         out["ww"] = np.zeros((shp[0], shp[2], shp[3]))
     out["grid"] = read_grid(path, shp[1], float(out["config"].get("lz", 1.0)))
     return out
+
+
+def read_grid(path: str, nz: int | None = None, lz: float = 1.0) -> dict:
+    """Read a wall-normal grid: {zf (nz+1 faces), dzf (nz widths), zc (nz centres)}, float64.
+    path: CaNS's grid.bin (stream of dzc, dzf, zc, zf over k = 1..nz; zf[0] = 0 is implicit) or
+    grid.out (text rows 0, zf, zc, dzf, dzc over k = 0..nz+1): dzf and zc as CaNS has them (CaNS
+    sums zf and zc up from the widths, so diff(zf) need not equal its dzf to the last bit);
+    a field file of save_field (.h5, grid/zf and grid/dzf); a .npy or text file of the nz+1 faces
+    (dzf = diff(zf), zc the face midpoints). nz: the expected cell count (None: from the file)."""
+    name = os.path.basename(path)
+    if not os.path.isfile(path):
+        raise SolverError(f"grid file not found: {path}")
+    zc = dzf = None
+    try:
+        if path.endswith(".bin"):
+            raw = np.fromfile(path, dtype=np.float64)
+            n = raw.size // 4 if nz is None else nz
+            if n < 1 or raw.size != 4 * n:
+                raise SolverError(f"grid file {name}: {raw.size} float64 values, expected 4 nz = {4 * n} "
+                                  "(CaNS grid.bin: dzc, dzf, zc, zf over k = 1..nz)")
+            dzf, zc = raw[n:2 * n].copy(), raw[2 * n:3 * n].copy()
+            zf = np.concatenate([[0.0], raw[3 * n:]])
+        elif path.endswith((".h5", ".hdf5")):
+            import h5py
+            with h5py.File(path, "r") as h:
+                zf = np.asarray(h["grid/zf"], dtype=np.float64)
+                dzf = np.asarray(h["grid/dzf"], dtype=np.float64) if "grid/dzf" in h else None
+                zc = np.asarray(h["grid/zc"], dtype=np.float64) if "grid/zc" in h else None
+        elif path.endswith(".npy"):
+            zf = np.load(path, allow_pickle=False).astype(np.float64)
+        else:
+            a = np.loadtxt(path, dtype=np.float64, ndmin=2)
+            if a.shape[1] == 5:                          # CaNS grid.out, k = 0..nz+1
+                zf, zc, dzf = a[:-1, 1].copy(), a[1:-1, 2].copy(), a[1:-1, 3].copy()
+            elif a.shape[1] == 1 or a.shape[0] == 1:
+                zf = a.reshape(-1)
+            else:
+                raise SolverError(f"grid file {name}: {a.shape[0]}x{a.shape[1]} table; expected one face per "
+                                  "line or CaNS's grid.out (5 columns)")
+    except SolverError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise SolverError(f"unreadable grid file {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    if zf.ndim != 1:
+        raise SolverError(f"grid file {name}: expected a one-dimensional list of faces")
+    n = zf.size - 1 if nz is None else nz
+    zf = check_faces(zf, n, lz, f"grid file {name}")
+    for what, a in (("dzf", dzf), ("zc", zc)):
+        if a is not None and a.shape != (n,):
+            raise SolverError(f"grid file {name}: {what} has {a.size} values, expected nz = {n}")
+    if dzf is None:
+        dzf = np.diff(zf)
+    elif not (np.all(dzf > 0) and np.allclose(np.cumsum(dzf), zf[1:], rtol=0, atol=1e-12 * lz)):
+        raise SolverError(f"grid file {name}: cell widths dzf do not add up to the faces zf")
+    if zc is None:
+        zc = 0.5 * (zf[:-1] + zf[1:])
+    elif not np.allclose(zc, 0.5 * (zf[:-1] + zf[1:]), rtol=0, atol=1e-12 * lz):
+        raise SolverError(f"grid file {name}: cell centres zc are not midway between the faces")
+    return dict(zf=zf, dzf=dzf, zc=zc)
+
+
+def write_grid(path: str, grid: "Grid"):
+    """Write a grid as CaNS's grid.bin (dzc, dzf, zc, zf over k = 1..nz, float64 stream), which
+    read_grid (and Config.grid_file) reads back exactly."""
+    def write(tmp):
+        with open(tmp, "wb") as fh:
+            for a in (grid.dzc, grid.dzf, grid.zc, grid.zf[1:]):
+                fh.write(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    atomic_write(path, write)
 
 
 def write_cans(path: str, flow: Channel, member: int = 0, layout: str = "single"):
