@@ -30,6 +30,10 @@ Launch:
     python solver.py --preset demo --time 100 --run-name demo --device cpu --resume   # continue it to t = 100
     python solver.py --help                                                 # every flag
 Python API: see README ("Driving the solver from Python").
+
+The file follows CaNS's operators: Config and Grid; momentum (mom.f90); the z-solves; the
+Poisson solver (solver.f90); one RK3 substep (rk.f90, fillps.f90, correc.f90, updatep.f90);
+Channel, which steps the batch; statistics; I/O; the command line.
 """
 from __future__ import annotations
 
@@ -115,19 +119,19 @@ class Config:
     implicit_z: bool = True     # Crank-Nicolson wall-normal diffusion (paper's build); False = explicit
     poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul) or 'sweep' (the
                                 # Thomas solve per wavenumber pair, unrolled over z and fused by the compiler
-                                # when the solver is compiled, else a loop); 'auto' = sweep when compiled on
-                                # the CPU, else eig (the fastest measured, BENCHMARKS.md)
+                                # when the solver is compiled, else a loop); 'auto' = the fastest measured:
+                                # sweep when compiled on the CPU, else eig (choose_z_solves)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
                                 # (matmul) or 'sweep' (the Thomas loop unrolled, fused by the compiler);
                                 # 'auto' = the fastest measured: band for compiled CPU runs, sweep for
-                                # compiled float32 CUDA runs, else dense
+                                # compiled float32 CUDA runs, else dense (choose_z_solves)
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
     flow_chunk: int = 0         # flows per pass of the step's kernels: the batch is stepped in slabs of
                                 # this many flows one after the other (in one CUDA graph); 0 = auto:
-                                # one at a time for flows that fill the GPU alone (>= BIG_FLOW_POINTS
-                                # grid points, on CUDA: the paper grid), else the whole batch at once
+                                # one at a time in the big-flow layout (big_flow: the paper grid on
+                                # CUDA), else the whole batch at once
 
     def __post_init__(self):
         if self.zf is not None and not isinstance(self.zf, str):   # a list (e.g. from JSON) held as a tuple
@@ -262,9 +266,10 @@ def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------
-# Boundary conditions in z: ghost layers for the stencils
+# Momentum (CaNS mom.f90): neighbours with the boundary ghosts, symmetry-preserving
+# advection and diffusion
 # ----------------------------------------------------------------------------------
-# z-neighbours. Compiled: a roll along z plus a boundary plane chosen by the plane index, pure
+# z-neighbours with the ghost layers of the wall and the symmetry plane. Compiled: a roll along z plus a boundary plane chosen by the plane index, pure
 # index arithmetic that inductor fuses into the consumer's kernel. Inductor lowers a torch.cat
 # as a ConcatKernel (the shifted field written to memory and read back) on the CPU always, and
 # on the GPU unless its inputs and users qualify for its pointwise cat (compiled CPU mfu
@@ -329,9 +334,6 @@ def _ym(a):
     return torch.roll(a, 1, -2)
 
 
-# ----------------------------------------------------------------------------------
-# Momentum: symmetry-preserving advection and diffusion (CaNS mom.f90, *_a_vv / *_d)
-# ----------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class Stencil:
     """The grid's coefficients in the stencils (CaNS's dxi, dyi, dzci, dzfi, ...): floats, and
@@ -360,7 +362,7 @@ class Stencil:
 
 
 def momentum_rhs(u, v, w, ww, c: Stencil, explicit_z: bool):
-    """Explicit right-hand sides (advection + x/y diffusion [+ z diffusion]) and the
+    """CaNS's *_a_vv (advection) and *_d (diffusion): explicit right-hand sides (advection + x/y diffusion [+ z diffusion]) and the
     wall-normal diffusion of the current fields, returned separately for Crank-Nicolson.
     Returns (ru, rv, rw, du, dv, dw); du, dv, dw are None with explicit_z (then in ru, rv, rw)."""
     dxi, dyi, nu = c.dxi, c.dyi, c.nu
@@ -526,25 +528,18 @@ def tri_sweep(r, lo, cp, deni, scale=None):
     return torch.stack(x, dim=1)
 
 
-def sweep_options(nz: int) -> dict:
-    """inductor options of the compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes,
-    which inductor's default max_fusion_size (64) would cut into many kernels, each boundary a
-    round trip of the sweep's planes through memory. Pointwise autotuning stays on, and its
-    spill threshold is lifted. Inductor scores a launch configuration that spills more than 16
-    registers as infinitely slow. When both of its candidates spill, as a one-pass sweep over
-    Nz planes can, it keeps the first one, untimed: 512 elements on 2 warps, 8 columns a thread
-    (torch 2.13's autotune_to_one_config). Without the lifted threshold the CN sweep measured
-    95 us a field on the H100, as slow as an untuned launch, where a tuned 256-element block ran
-    at 20 us; with it (and tri_sweep's precomputed cp) the float32 CN sweep runs the paper grid
-    at 1.856 ms/step against 2.118 for the dense GEMM (H100, B = 1). Which of the two made the
-    difference is not measured."""
-    return {"max_fusion_size": 8 * nz + 64, "triton.spill_threshold": 1 << 16}
-
-
-def compiled_sweep(options, scale=None):
-    """tri_sweep compiled into one kernel: y stays in registers, Nz values per column, so the
-    launch configuration decides whether they spill (sweep_options)."""
-    return torch.compile(functools.partial(tri_sweep, scale=scale), dynamic=False, options=options or None)
+def compiled_sweep(nz: int, scale=None):
+    """tri_sweep compiled into one kernel; y stays in registers, Nz values a column. Its inductor
+    options: an unrolled sweep is 2-5 Nz nodes, which the default max_fusion_size (64) would cut
+    into many kernels, each boundary a round trip of the planes through memory; and the spill
+    threshold of pointwise autotuning is lifted. Inductor scores a launch configuration that
+    spills more than 16 registers as infinitely slow, and when both of its candidates spill, as
+    a sweep over Nz planes can, it keeps the first one untimed (512 elements on 2 warps, 8
+    columns a thread: torch 2.13's autotune_to_one_config). Without the lifted threshold the CN
+    sweep took 95 us a field on the H100, where a tuned 256-element block took 20 us; with it
+    (and the precomputed cp) the float32 CN sweep beats the dense GEMM (choose_z_solves)."""
+    options = {"max_fusion_size": 8 * nz + 64, "triton.spill_threshold": 1 << 16}
+    return torch.compile(functools.partial(tri_sweep, scale=scale), dynamic=False, options=options)
 
 
 # ----------------------------------------------------------------------------------
@@ -580,7 +575,7 @@ class Poisson:
         ly = (2 * np.cos(2 * np.pi * ky / cfg.ny) - 2) / grid.dy ** 2
         lxy = ly[:, None] + lx[None, :]                 # (Ny, Nx/2+1), <= 0
         A = grid.lap_centre("neumann")
-        rdtype = dtype
+        t = lambda a: torch.tensor(a, dtype=dtype, device=device)
         if method == "eig":
             d = np.sqrt(grid.dzf)
             S = (d[:, None] * A) / d[None, :]           # D^1/2 A D^-1/2, symmetric
@@ -590,23 +585,21 @@ class Poisson:
             lam[k0] = 0.0
             V = Q / d[:, None]                          # D^-1/2 Q
             Vi = Q.T * d[None, :]                       # Q^T D^1/2
-            self.V = torch.tensor(V, dtype=rdtype, device=device)
-            self.Vi = torch.tensor(Vi, dtype=rdtype, device=device)
+            self.V, self.Vi = t(V), t(Vi)
             self.scale = 1.0 / (cfg.nx * cfg.ny)        # the inverse FFT's 1/N, saving it a pass
             if self.on_the_fly:
                 # the eigenvalues of D_xx + D_yy + D_zz, lam_k + lxy_ji, summed in the division's
                 # compiled kernel instead of stored (a spectrum-sized array: 2 B/pt in float32, a
                 # 14 MiB segment on the paper grid). Both terms are <= 0, so the sum does not
                 # cancel; it is exactly zero only for the null mode (lam[k0], lxy[0, 0] exact zeros)
-                self.lam = torch.tensor(lam, dtype=rdtype, device=device).view(-1, 1, 1)
-                self.lxy = torch.tensor(lxy, dtype=rdtype, device=device)
+                self.lam, self.lxy = t(lam).view(-1, 1, 1), t(lxy)
                 self._divide = torch.compile(spectral_divide, dynamic=False) if compiled else spectral_divide
             else:
                 den = lam[:, None, None] + lxy[None]
                 den[k0, 0, 0] = 1.0
                 inv = self.scale / den
                 inv[k0, 0, 0] = 0.0                     # null space -> zero volume mean
-                self.inv = torch.tensor(inv, dtype=rdtype, device=device)
+                self.inv = t(inv)
         else:
             n = cfg.nz
             lo = np.array([A[k, k - 1] if k > 0 else 0.0 for k in range(n)])
@@ -616,15 +609,14 @@ class Poisson:
             up3 = np.broadcast_to(up[:, None, None], di.shape).copy()
             # the singular (0,0) mode: pin phi[0] = 0, the mean is removed afterwards
             di[0, 0, 0], up3[0, 0, 0] = 1.0, 0.0
-            t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
-            self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
+            self.wz = t(grid.dzf / grid.dzf.sum())
             den, cp = thomas_sweeps(lo3, di, up3)
             deni = 1.0 / den
             deni[0, 0, 0] = 0.0                         # the pinned row: phi[0] of the (0,0) mode = 0
             # coefficients per wavenumber pair, (..., 1) so they broadcast over the real/imaginary
             # pair of the spectrum's real view
             scale = 1.0 / (cfg.nx * cfg.ny)             # the inverse FFT's 1/N, folded into the z-solve
-            self._zsolve = compiled_sweep(sweep_options(n), scale) if compiled else \
+            self._zsolve = compiled_sweep(n, scale) if compiled else \
                 functools.partial(tri_sweep, scale=scale)
             self._zargs = (t(lo).view(-1, 1, 1, 1), t(cp)[..., None], t(deni)[..., None])
 
@@ -637,9 +629,7 @@ class Poisson:
             g = zmatmul(self.Vi, f, out=scratch)
             # f is not needed again: with overwrite it is the caller's temporary, and Python >= 3.11
             # hands a call its argument's only reference, so it is freed here. Then two
-            # field-sized buffers are live at once (g and its spectrum, then g and phi), not three.
-            # (It did not change the H100's resident figure: the step's peak lies
-            # elsewhere.)
+            # field-sized buffers are live at once (g and its spectrum, then g and phi), not three
             del f
             gh = torch.fft.rfft2(g)
             if self.on_the_fly:
@@ -898,7 +888,7 @@ class Channel:
             comp = functools.partial(torch.compile, dynamic=False)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
-            self._cnz = compiled_sweep(sweep_options(n))
+            self._cnz = compiled_sweep(n)
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
