@@ -1181,9 +1181,6 @@ class Channel:
         energy budget (the Neumann ghost equals it)."""
         return self.p[:, 0]
 
-    def z_plus(self, u_tau: float) -> tuple[np.ndarray, np.ndarray]:
-        return self.grid.zc * u_tau / self.cfg.nu, self.grid.zf * u_tau / self.cfg.nu
-
     # ---- state for checkpoints ------------------------------------------------------
     def state(self) -> dict:
         return dict(u=self.u, v=self.v, w=self.w, p=self.p, ww=self.ww)

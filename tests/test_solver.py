@@ -291,6 +291,23 @@ def test_auto_choices_for_big_flows():
     assert S.Channel(small(flow_chunk=5), batch=3).chunk == 3
 
 
+def test_auto_z_solves_per_device_and_precision():
+    """choose_z_solves, the one place 'auto' is resolved: compiled CUDA takes the CN sweep in float32
+    and the dense CN in float64 with the eig Poisson; compiled CPU the band CN and the sweep
+    Poisson; eager, anywhere, the dense CN and eig. An explicit choice wins; explicit_z has no CN."""
+    cfg = small()
+    for device in ("cpu", "cuda"):
+        for dtype in (torch.float32, F64):
+            for compiled in (False, True):
+                want = ("dense", "eig")
+                if compiled:
+                    want = ("band", "sweep") if device == "cpu" else \
+                        ("sweep" if dtype == torch.float32 else "dense", "eig")
+                assert S.choose_z_solves(cfg, device, dtype, compiled) == want, (device, dtype, compiled)
+    assert S.choose_z_solves(small(cn_solve="sweep", poisson="sweep"), "cuda", F64, True) == ("sweep", "sweep")
+    assert S.choose_z_solves(small(implicit_z=False), "cuda", torch.float32, True) == ("explicit", "eig")
+
+
 def test_solver_sets_small_cublas_workspaces_unless_the_user_did():
     """Importing solver sets CUBLAS_WORKSPACE_CONFIG=:16:8 (5 B/pt less on the paper grid, timed
     on the GPU), and leaves a value the user set alone."""
