@@ -1845,7 +1845,7 @@ class RunArgs:
                           "U_b ~1e-10 off)", choices=("exact", "cans"))
     explicit_z: bool = option(False, "treat wall-normal diffusion explicitly (default: Crank-Nicolson)")
     poisson: str = option("auto", "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig "
-                          "(dense eigen-basis) or sweep (Thomas, compiled with the solver)",
+                          "(dense eigen-basis) or sweep (Thomas, compiled with the solver, else a loop over z)",
                           choices=("auto", "eig", "sweep"))
     compile: bool = option(False, "torch.compile the stencils on the CPU as well (always on with CUDA); pays off "
                            "after a few hundred steps")
