@@ -17,7 +17,7 @@
 # Small results are packed into $OUT/results.tgz (the device returns at most 8 files). Needs
 # runs/fields/mfu_field.h5 (carry runs/fields). Examples:
 #   bash benchmarks/device_measure.sh                                  # bench + profile + ES
-#   PLAN=paper:float32:1:compile+graph,paper:float32:1:cnscan,paper:float32:1:bigfuse ES=0 CHECK=0 \
+#   PLAN=paper:float32:1:compile+graph,paper:float32:1:dense,paper:float32:1:sweep+c1 ES=0 CHECK=0 \
 #     bash benchmarks/device_measure.sh                                # the next solver variants
 set -uo pipefail
 export PYTHONUNBUFFERED=1
