@@ -30,6 +30,10 @@ Launch:
     python solver.py --preset demo --time 100 --run-name demo --device cpu --resume   # continue it to t = 100
     python solver.py --help                                                 # every flag
 Python API: see README ("Driving the solver from Python").
+
+The file follows CaNS's operators: Config and Grid; momentum (mom.f90); the z-solves; the
+Poisson solver (solver.f90); one RK3 substep (rk.f90, fillps.f90, correc.f90, updatep.f90);
+Channel, which steps the batch; statistics; I/O; the command line.
 """
 from __future__ import annotations
 
@@ -48,7 +52,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
-from torch._higher_order_ops.associative_scan import associative_scan
 
 # cuBLAS workspaces of 8 x 16 KiB instead of PyTorch's 32 MiB (Hopper) per handle: 5 B/pt less on
 # the paper grid at B = 1 in fp32, at the same speed there and on the mfu batch (H100). The
@@ -114,23 +117,21 @@ class Config:
                                 # (VALIDATION.md); with explicit z-diffusion the two agree to round-off
     det_index: int = 20         # detection plane, CaNS 1-based index k: u at zc[k-1], w at zf[k]
     implicit_z: bool = True     # Crank-Nicolson wall-normal diffusion (paper's build); False = explicit
-    poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul), 'thomas'
-                                # (loop over z), 'sweep' (that loop unrolled, fused by the compiler)
-                                # or 'scan' (Thomas as associative scans; compiled on CUDA);
-                                # 'auto' = sweep when compiled on the CPU, else eig (the fastest measured:
-                                # on the H100 the sweep costs 1.2 ms/step more, paper fp32)
+    poisson: str = "auto"       # z-direction Poisson solve: 'eig' (dense eigen-basis matmul) or 'sweep' (the
+                                # Thomas solve per wavenumber pair, unrolled over z and fused by the compiler
+                                # when the solver is compiled, else a loop); 'auto' = the fastest measured:
+                                # sweep when compiled on the CPU, else eig (choose_z_solves)
     cn_solve: str = "auto"      # Crank-Nicolson z-solve: 'band' (truncated inverse, fused stencil), 'dense'
-                                # (matmul), 'block' (the truncated inverse as a block-tridiagonal batched
-                                # matmul over overlapping z-windows), 'scan' (Thomas as associative scans), 'sweep' (the Thomas
-                                # loop unrolled, fused by the compiler); 'auto' = the fastest measured:
-                                # band for compiled CPU runs, sweep for compiled float32 CUDA runs, else dense
+                                # (matmul) or 'sweep' (the Thomas loop unrolled, fused by the compiler);
+                                # 'auto' = the fastest measured: band for compiled CPU runs, sweep for
+                                # compiled float32 CUDA runs, else dense (choose_z_solves)
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
     flow_chunk: int = 0         # flows per pass of the step's kernels: the batch is stepped in slabs of
                                 # this many flows one after the other (in one CUDA graph); 0 = auto:
-                                # one at a time for flows that fill the GPU alone (>= BIG_FLOW_POINTS
-                                # grid points, on CUDA: the paper grid), else the whole batch at once
+                                # one at a time in the big-flow layout (big_flow: the paper grid on
+                                # CUDA), else the whole batch at once
 
     def __post_init__(self):
         if self.zf is not None and not isinstance(self.zf, str):   # a list (e.g. from JSON) held as a tuple
@@ -158,8 +159,8 @@ class Config:
             raise SolverError("lengths, re_b and dt must be positive")
         if not 1 <= self.det_index <= self.nz - 1:
             raise SolverError(f"det_index={self.det_index} outside 1..{self.nz - 1}")
-        if self.poisson not in ("auto", "eig", "thomas", "scan", "sweep"):
-            raise SolverError(f"poisson='{self.poisson}': choose 'auto', 'eig', 'thomas', 'scan' or 'sweep'")
+        if self.poisson not in ("auto", "eig", "sweep"):
+            raise SolverError(f"poisson='{self.poisson}': choose 'auto', 'eig' or 'sweep'")
         if self.gr < 0:
             raise SolverError("gr must be >= 0")
         if self.zf is not None:
@@ -168,8 +169,8 @@ class Config:
             check_faces(self.zf, self.nz, self.lz, "zf")
         if self.forcing not in ("exact", "cans"):
             raise SolverError(f"forcing='{self.forcing}': choose 'exact' or 'cans'")
-        if self.cn_solve not in ("auto", "band", "block", "dense", "scan", "sweep"):
-            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'block', 'dense', 'scan' or 'sweep'")
+        if self.cn_solve not in ("auto", "band", "dense", "sweep"):
+            raise SolverError(f"cn_solve='{self.cn_solve}': choose 'auto', 'band', 'dense' or 'sweep'")
         if self.flow_chunk < 0:
             raise SolverError(f"flow_chunk={self.flow_chunk}: must be >= 1 (or 0 = auto)")
 
@@ -258,75 +259,6 @@ def check_faces(zf, nz: int, lz: float, what: str) -> np.ndarray:
     return z
 
 
-def read_grid(path: str, nz: int | None = None, lz: float = 1.0) -> dict:
-    """Read a wall-normal grid: {zf (nz+1 faces), dzf (nz widths), zc (nz centres)}, float64.
-    path: CaNS's grid.bin (stream of dzc, dzf, zc, zf over k = 1..nz; zf[0] = 0 is implicit) or
-    grid.out (text rows 0, zf, zc, dzf, dzc over k = 0..nz+1): dzf and zc as CaNS has them (CaNS
-    sums zf and zc up from the widths, so diff(zf) need not equal its dzf to the last bit);
-    a field file of save_field (.h5, grid/zf and grid/dzf); a .npy or text file of the nz+1 faces
-    (dzf = diff(zf), zc the face midpoints). nz: the expected cell count (None: from the file)."""
-    name = os.path.basename(path)
-    if not os.path.isfile(path):
-        raise SolverError(f"grid file not found: {path}")
-    zc = dzf = None
-    try:
-        if path.endswith(".bin"):
-            raw = np.fromfile(path, dtype=np.float64)
-            n = raw.size // 4 if nz is None else nz
-            if n < 1 or raw.size != 4 * n:
-                raise SolverError(f"grid file {name}: {raw.size} float64 values, expected 4 nz = {4 * n} "
-                                  "(CaNS grid.bin: dzc, dzf, zc, zf over k = 1..nz)")
-            dzf, zc = raw[n:2 * n].copy(), raw[2 * n:3 * n].copy()
-            zf = np.concatenate([[0.0], raw[3 * n:]])
-        elif path.endswith((".h5", ".hdf5")):
-            import h5py
-            with h5py.File(path, "r") as h:
-                zf = np.asarray(h["grid/zf"], dtype=np.float64)
-                dzf = np.asarray(h["grid/dzf"], dtype=np.float64) if "grid/dzf" in h else None
-                zc = np.asarray(h["grid/zc"], dtype=np.float64) if "grid/zc" in h else None
-        elif path.endswith(".npy"):
-            zf = np.load(path, allow_pickle=False).astype(np.float64)
-        else:
-            a = np.loadtxt(path, dtype=np.float64, ndmin=2)
-            if a.shape[1] == 5:                          # CaNS grid.out, k = 0..nz+1
-                zf, zc, dzf = a[:-1, 1].copy(), a[1:-1, 2].copy(), a[1:-1, 3].copy()
-            elif a.shape[1] == 1 or a.shape[0] == 1:
-                zf = a.reshape(-1)
-            else:
-                raise SolverError(f"grid file {name}: {a.shape[0]}x{a.shape[1]} table; expected one face per "
-                                  "line or CaNS's grid.out (5 columns)")
-    except SolverError:
-        raise
-    except (OSError, KeyError, ValueError, TypeError) as e:
-        raise SolverError(f"unreadable grid file {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
-    if zf.ndim != 1:
-        raise SolverError(f"grid file {name}: expected a one-dimensional list of faces")
-    n = zf.size - 1 if nz is None else nz
-    zf = check_faces(zf, n, lz, f"grid file {name}")
-    for what, a in (("dzf", dzf), ("zc", zc)):
-        if a is not None and a.shape != (n,):
-            raise SolverError(f"grid file {name}: {what} has {a.size} values, expected nz = {n}")
-    if dzf is None:
-        dzf = np.diff(zf)
-    elif not (np.all(dzf > 0) and np.allclose(np.cumsum(dzf), zf[1:], rtol=0, atol=1e-12 * lz)):
-        raise SolverError(f"grid file {name}: cell widths dzf do not add up to the faces zf")
-    if zc is None:
-        zc = 0.5 * (zf[:-1] + zf[1:])
-    elif not np.allclose(zc, 0.5 * (zf[:-1] + zf[1:]), rtol=0, atol=1e-12 * lz):
-        raise SolverError(f"grid file {name}: cell centres zc are not midway between the faces")
-    return dict(zf=zf, dzf=dzf, zc=zc)
-
-
-def write_grid(path: str, grid: "Grid"):
-    """Write a grid as CaNS's grid.bin (dzc, dzf, zc, zf over k = 1..nz, float64 stream), which
-    read_grid (and Config.grid_file) reads back exactly."""
-    def write(tmp):
-        with open(tmp, "wb") as fh:
-            for a in (grid.dzc, grid.dzf, grid.zc, grid.zf[1:]):
-                fh.write(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    atomic_write(path, write)
-
-
 def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
     """Half-channel Poiseuille profile with bulk velocity 1: U = 3(z/H - z^2/(2H^2))."""
     s = z / lz
@@ -334,9 +266,10 @@ def laminar_profile(z: np.ndarray, lz: float = 1.0) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------
-# Boundary conditions in z: ghost layers for the stencils
+# Momentum (CaNS mom.f90): neighbours with the boundary ghosts, symmetry-preserving
+# advection and diffusion
 # ----------------------------------------------------------------------------------
-# z-neighbours. Compiled: a roll along z plus a boundary plane chosen by the plane index, pure
+# z-neighbours with the ghost layers of the wall and the symmetry plane. Compiled: a roll along z plus a boundary plane chosen by the plane index, pure
 # index arithmetic that inductor fuses into the consumer's kernel. Inductor lowers a torch.cat
 # as a ConcatKernel (the shifted field written to memory and read back) on the CPU always, and
 # on the GPU unless its inputs and users qualify for its pointwise cat (compiled CPU mfu
@@ -401,16 +334,39 @@ def _ym(a):
     return torch.roll(a, 1, -2)
 
 
-# ----------------------------------------------------------------------------------
-# Momentum: symmetry-preserving advection and diffusion (CaNS mom.f90, *_a_vv / *_d)
-# ----------------------------------------------------------------------------------
-def momentum_rhs(u, v, w, ww, c, explicit_z: bool):
-    """Explicit right-hand sides (advection + x/y diffusion [+ z diffusion]) and the
-    wall-normal diffusion of the current fields, returned separately for Crank-Nicolson.
+@dataclass(frozen=True, eq=False)
+class Stencil:
+    """The grid's coefficients in the stencils (CaNS's dxi, dyi, dzci, dzfi, ...): floats, and
+    z-profiles (Nz, 1, 1) in the working dtype that broadcast against (B, Nz, Ny, Nx) fields."""
+    dxi: float
+    dyi: float
+    nu: float
+    dzfi: torch.Tensor          # 1/dzf_k, the cell widths
+    dzci: torch.Tensor          # 1/dzc_k, centre k to centre k+1 (the last to its mirrored ghost)
+    dzci_m: torch.Tensor        # 1/dzc_k-1 (at k = 0: to the wall's mirrored ghost centre)
+    dzfi_p: torch.Tensor        # 1/dzf_k+1 (the last cell's own)
+    # dzf_k/dzc_k and dzf_k+1/dzc_k (they sum to 2): with the 0.25 of the VV fluxes, the
+    # volume-weighted face average of u, v times the x- or y-average of w
+    rdzm: torch.Tensor
+    rdzp: torch.Tensor
+    wmask: torch.Tensor         # 1 on the faces 1..Nz-1, 0 on the symmetry face (w = 0 there)
 
-    c: dict of coefficient tensors shaped (Nz,1,1). Returns (ru, rv, rw, du, dv, dw)."""
-    dxi, dyi, nu = c["dxi"], c["dyi"], c["nu"]
-    dzfi, dzci, dzci_m = c["dzfi"], c["dzci"], c["dzci_m"]
+    @staticmethod
+    def of(g: "Grid", device, dtype) -> "Stencil":
+        col = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), device=device).to(dtype).view(-1, 1, 1)
+        dzf_next = np.append(g.dzf[1:], g.dzf[-1])
+        return Stencil(dxi=1.0 / g.dx, dyi=1.0 / g.dy, nu=g.cfg.nu, dzfi=col(1 / g.dzf), dzci=col(1 / g.dzc),
+                       dzci_m=col(np.concatenate([[1 / g.dzc_wall], 1 / g.dzc[:-1]])), dzfi_p=col(1 / dzf_next),
+                       rdzm=col(g.dzf / g.dzc), rdzp=col(dzf_next / g.dzc),
+                       wmask=col(np.r_[np.ones(g.cfg.nz - 1), 0.0]))
+
+
+def momentum_rhs(u, v, w, ww, c: Stencil, explicit_z: bool):
+    """CaNS's *_a_vv (advection) and *_d (diffusion): explicit right-hand sides (advection + x/y diffusion [+ z diffusion]) and the
+    wall-normal diffusion of the current fields, returned separately for Crank-Nicolson.
+    Returns (ru, rv, rw, du, dv, dw); du, dv, dw are None with explicit_z (then in ru, rv, rw)."""
+    dxi, dyi, nu = c.dxi, c.dyi, c.nu
+    dzfi, dzci, dzci_m = c.dzfi, c.dzci, c.dzci_m
     up, um, vp, vm = _zp_c(u), _zm_c(u), _zp_c(v), _zm_c(v)
     wm = _zm_w(w, ww)
     # u-momentum at (x face, y centre, z centre)
@@ -433,7 +389,7 @@ def momentum_rhs(u, v, w, ww, c, explicit_z: bool):
           + nu * (dxi * dxi * (_xp(v) - 2 * v + _xm(v)) + dyi * dyi * (ypv - 2 * v + ymv)))
     # w-momentum at (x centre, y centre, z face); u, v interpolated to the face with
     # volume weights (CaNS rdzm/rdzp) so the discrete advection stays skew-symmetric
-    rdzm, rdzp = c["rdzm"], c["rdzp"]
+    rdzm, rdzp = c.rdzm, c.rdzp
     uf = rdzm * u + rdzp * up
     vf = rdzm * v + rdzp * vp
     wp = _zp_w(w)
@@ -446,27 +402,38 @@ def momentum_rhs(u, v, w, ww, c, explicit_z: bool):
     # wall-normal diffusion (no-slip ghost at the wall, symmetry at the top)
     du = nu * dzfi * ((up - u) * dzci - (u - um) * dzci_m)
     dv = nu * dzfi * ((vp - v) * dzci - (v - vm) * dzci_m)
-    dw = nu * dzci * ((wp - w) * c["dzfi_p"] - (w - wm) * dzfi)
-    rw = rw * c["wmask"]
-    dw = dw * c["wmask"]                               # the symmetry face stays at w=0
+    dw = nu * dzci * ((wp - w) * c.dzfi_p - (w - wm) * dzfi)
+    rw = rw * c.wmask
+    dw = dw * c.wmask                                  # the symmetry face stays at w=0
     if explicit_z:
         return ru + du, rv + dv, rw + dw, None, None, None
     return ru, rv, rw, du, dv, dw
 
 
-def predictor(u, v, w, p, ru, rv, rw, ruo, rvo, rwo, du, dv, dw, c, f1, f2, f12, half):
-    """u* = u + f1 RHS + f2 RHS_old - f12 grad p + half D_z u, half = f12/2 for Crank-Nicolson
-    (CaNS rk.f90); the implicit half follows as a matmul."""
-    dxi, dyi, dzci = c["dxi"], c["dyi"], c["dzci"]
-    dpz = (_zp_c(p) - p) * dzci                       # zero on the top plane
-    us = u + f1 * ru + f2 * ruo - f12 * dxi * (_xp(p) - p)
-    vs = v + f1 * rv + f2 * rvo - f12 * dyi * (_yp(p) - p)
-    ws = w + f1 * rw + f2 * rwo - f12 * dpz * c["wmask"]
-    if du is not None:
-        us = us + half * du
-        vs = vs + half * dv
-        ws = ws + half * dw
-    return us, vs, ws
+# ----------------------------------------------------------------------------------
+# z-solves along the wall-normal direction: the Crank-Nicolson and Poisson solves
+# that 'auto' picks (choose_z_solves)
+# ----------------------------------------------------------------------------------
+def choose_z_solves(cfg: Config, device, dtype, compiled: bool) -> tuple[str, str]:
+    """(Crank-Nicolson z-solve, Poisson z-solve) of a run, 'auto' resolved to the fastest measured
+    (BENCHMARKS.md). CN: on CUDA compiled, the Thomas sweep in float32 (H100, paper grid, B = 1:
+    1.856 ms/step against 2.118 for the dense GEMM) and the dense GEMM in float64 (3.386 against
+    4.769 for the sweep); compiled on the CPU, the band (mfu fp32: 23 against 59 ms/step dense;
+    on the H100 it is L2-bound, 2b+1 shifted plane loads); eager, the dense GEMM. Poisson:
+    compiled on the CPU, the sweep (mfu fp64, band CN: 31-33 against 33-38 ms/step eig; equal
+    in fp32); else the eigen basis (H100, paper fp32 with the CN sweep: the Poisson sweep cost
+    1.17 ms/step more). 'explicit' CN: no implicit z-solve (cfg.implicit_z False)."""
+    cuda = torch.device(device).type == "cuda"
+    if not cfg.implicit_z:
+        cn = "explicit"
+    elif cfg.cn_solve != "auto":
+        cn = cfg.cn_solve
+    elif compiled:
+        cn = ("sweep" if dtype == torch.float32 else "dense") if cuda else "band"
+    else:
+        cn = "dense"
+    poisson = cfg.poisson if cfg.poisson != "auto" else ("sweep" if compiled and not cuda else "eig")
+    return cn, poisson
 
 
 def band_matrix(M: np.ndarray, b: int) -> np.ndarray:
@@ -504,35 +471,17 @@ def apply_band(C, a):
     return out
 
 
-def block_size(n: int, b: int) -> int | None:
-    """Smallest divisor s of n with b <= s <= n/3: z-blocks of s planes, each of whose rows
-    reaches at most b planes, see only their own and the two neighbouring blocks."""
-    return next((s for s in range(max(b, 1), n // 3 + 1) if n % s == 0), None)
-
-
-def block_matrix(M: np.ndarray, s: int):
-    """M (band-truncated, half-bandwidth <= s) in z-blocks of s rows: the first and last
-    blocks against their 2s-plane windows, (s, 2s) each, and the interior blocks i = 1..n/s-2
-    against the 3s planes of blocks i-1, i, i+1, (n/s - 2, s, 3s)."""
-    n = M.shape[0]
-    mid = np.stack([M[i * s:(i + 1) * s, (i - 1) * s:(i + 2) * s] for i in range(1, n // s - 1)])
-    return M[:s, :2 * s], mid, M[n - s:, n - 2 * s:]
-
-
-def zmatmul_block(Mb, a, out=None):
-    """M a along z, M as block_matrix's (first, interior, last) blocks: per flow one batched
-    GEMM over the interior's overlapping 3s-plane windows of a (a strided view, no copy) and
-    two small GEMMs for the end blocks; 3s/n of the dense GEMM's work. out: as zmatmul's."""
-    first, mid, last = Mb
-    out = torch.empty_like(a) if out is None else out
-    s, nb = first.shape[0], mid.shape[0]
-    n, N = a.shape[1], a.shape[2] * a.shape[3]
-    for f in range(a.shape[0]):
-        af, of = a[f].view(n, N), out[f].view(n, N)
-        torch.mm(first, af[:2 * s], out=of[:s])
-        torch.bmm(mid, af.as_strided((nb, 3 * s, N), (s * N, N, 1)), out=of[s:n - s].view(nb, s, N))
-        torch.mm(last, af[n - 2 * s:], out=of[n - s:])
-    return out
+def zmatmul(M, a, out=None):
+    """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
+    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a contiguous
+    buffer of a's shape to write into, other than a."""
+    B, n = a.shape[0], a.shape[1]
+    a2 = a.reshape(B, n, -1)
+    if B == 1:
+        r = torch.mm(M, a2[0], out=None if out is None else out.view(n, -1))
+    else:
+        r = torch.bmm(M.expand(B, n, n), a2, out=None if out is None else out.view(B, n, -1))
+    return r.view_as(a) if out is None else out
 
 
 def thomas_sweeps(lo, di, up):
@@ -554,23 +503,6 @@ def thomas_factors(T: np.ndarray):
     return lo, cp, 1.0 / den
 
 
-def thomas_coefficients(T: np.ndarray):
-    """The Thomas sweeps of a tridiagonal T as two linear recurrences: forward
-    y_k = a_k y_k-1 + b_k r_k, backward x_k = c_k x_k+1 + y_k. Returns (a, b, c)."""
-    lo, cp, deni = thomas_factors(T)
-    return -lo * deni, deni, -cp
-
-
-def tri_scan(r, a, b, c, mode: str):
-    """Solve T x = r along z (dim 1) from T's thomas_coefficients (broadcastable against r:
-    (Nz, 1, 1) for the CN operators, per wavenumber for the Poisson), as two associative
-    scans (one pass each)."""
-    shape = r.shape
-    _, y = associative_scan(_linrec, (a.expand(shape), b * r), dim=1, combine_mode=mode)
-    _, x = associative_scan(_linrec, (c.expand(shape), y), dim=1, reverse=True, combine_mode=mode)
-    return x
-
-
 def tri_sweep(r, lo, cp, deni, scale=None):
     """The Thomas solve along z (dim 1) written out plane by plane,
     y_k = (r_k - lo_k y_k-1) deni_k, x_k = y_k - cp_k x_k+1 (lo: the lower diagonal; deni:
@@ -584,152 +516,35 @@ def tri_sweep(r, lo, cp, deni, scale=None):
     in float32 they would cost 1e-5 relative error at the low wavenumbers.) scale: returns
     scale * x, applied in the back-substitution (a free multiply in registers; the Poisson
     folds the inverse FFT's 1/N into it instead of a pass of its own)."""
-    return torch.stack(_back_planes(_forward_planes(r, lo, deni), cp, scale), dim=1)
-
-
-def _forward_planes(r, lo, deni):
+    n = r.shape[1]
     y = [r[:, 0] * deni[0]]
-    for k in range(1, r.shape[1]):
+    for k in range(1, n):
         y.append((r[:, k] - lo[k] * y[k - 1]) * deni[k])
-    return y
-
-
-def _back_planes(y, cp, scale):
-    n = len(y)
     sc = (lambda a: a) if scale is None else (lambda a: a * scale)
     x = [None] * n
     x[n - 1] = sc(y[n - 1])
     for k in range(n - 2, -1, -1):
         x[k] = sc(y[k]) - cp[k] * x[k + 1]
-    return x
+    return torch.stack(x, dim=1)
 
 
-def tri_forward(r, lo, deni):
-    """tri_sweep's forward elimination alone: y (B, Nz, ...)."""
-    return torch.stack(_forward_planes(r, lo, deni), dim=1)
+def compiled_sweep(nz: int, scale=None):
+    """tri_sweep compiled into one kernel; y stays in registers, Nz values a column. Its inductor
+    options: an unrolled sweep is 2-5 Nz nodes, which the default max_fusion_size (64) would cut
+    into many kernels, each boundary a round trip of the planes through memory; and the spill
+    threshold of pointwise autotuning is lifted. Inductor scores a launch configuration that
+    spills more than 16 registers as infinitely slow, and when both of its candidates spill, as
+    a sweep over Nz planes can, it keeps the first one untimed (512 elements on 2 warps, 8
+    columns a thread: torch 2.13's autotune_to_one_config). Without the lifted threshold the CN
+    sweep took 95 us a field on the H100, where a tuned 256-element block took 20 us; with it
+    (and the precomputed cp) the float32 CN sweep beats the dense GEMM (choose_z_solves)."""
+    options = {"max_fusion_size": 8 * nz + 64, "triton.spill_threshold": 1 << 16}
+    return torch.compile(functools.partial(tri_sweep, scale=scale), dynamic=False, options=options)
 
 
-def tri_back(y, cp, scale=None):
-    """tri_sweep's back-substitution alone, from tri_forward's y."""
-    return torch.stack(_back_planes(y.unbind(1), cp, scale), dim=1)
-
-
-def compiled_sweep(options, scale=None, passes: int | None = None):
-    """tri_sweep compiled: one kernel (passes=1: y stays in registers, Nz values per column,
-    so the launch configuration decides whether they spill), or two (passes=2: forward and
-    back-substitution each carry one value per column, at the price of writing and reading y:
-    twice the traffic, no spills). None: the module switch SWEEP_PASSES."""
-    passes = SWEEP_PASSES if passes is None else passes
-    comp = functools.partial(torch.compile, dynamic=False, options=options or None)
-    if passes == 1:
-        return comp(functools.partial(tri_sweep, scale=scale))
-    if passes != 2:
-        raise SolverError(f"SWEEP_PASSES={passes}: choose 1 or 2")
-    fwd, back = comp(tri_forward), comp(functools.partial(tri_back, scale=scale))
-    return lambda r, lo, cp, deni: back(fwd(r, lo, deni), cp)
-
-
-def rk_predictor(u, v, w, p, ww, ruo, rvo, rwo, c, f1, f2, f12, half, cn, explicit_z: bool, first: bool,
-                 plane_sum: bool = True, in_place: bool = False):
-    """momentum_rhs + predictor (+ the banded Crank-Nicolson solve when cn is given) in one
-    function, so the compiler fuses them and the wall-normal diffusion never reaches memory.
-    ruo, rvo, rwo: the previous substep's right-hand sides (not read in the first substep,
-    rho = 0). in_place: overwrite them with this substep's (one set of RHS buffers lives
-    instead of an old and a new set, 12 B/pt in float32; on the H100 it measured faster on the
-    paper grid, where it is on by default, and slower on the mfu batch: RHS_IN_PLACE).
-    Returns (us, vs, ws, float64 plane sums of u* before the z-solve or None when plane_sum is
-    False (the caller then sums u* in a pass of its own), the new RHS or None when in place)."""
-    ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit_z)
-    ro = (0.0, 0.0, 0.0) if first else (ruo, rvo, rwo)
-    us, vs, ws = predictor(u, v, w, p, ru, rv, rw, *ro, du, dv, dw, c, f1, f2, f12, half)
-    rhs = (ru, rv, rw)
-    if in_place:
-        ruo.copy_(ru)
-        rvo.copy_(rv)
-        rwo.copy_(rw)
-        rhs = None
-    # for U_b, float64 accumulation
-    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64) if plane_sum else None
-    if cn is not None and cn[0] == "band":
-        _, Cu, Cw, gw = cn
-        us, vs = apply_band(Cu, us), apply_band(Cu, vs)
-        ws = apply_band(Cw, ws) + gw * ww.unsqueeze(1)
-    elif cn is not None:                                 # ("scan", u coefficients, w coefficients, g_w, mode)
-        _, su, sw, gw, mode = cn
-        us, vs = tri_scan(us, *su, mode=mode), tri_scan(vs, *su, mode=mode)
-        ws = tri_scan(ws, *sw, mode=mode) + gw * ww.unsqueeze(1)
-    return us, vs, ws, us_sum, rhs
-
-
-def divergence(u, v, w, ww, c, scale=1.0, gw=None):
-    """Discrete divergence at cell centres (CaNS fillps.f90), times scale; gw: w += gw*w_w
-    first (the implicit solve's wall term, fused here rather than given its own pass)."""
-    if gw is not None:
-        w = w + gw * ww.unsqueeze(1)
-    return (c["dxi"] * (u - _xm(u)) + c["dyi"] * (v - _ym(v))
-            + c["dzfi"] * (w - _zm_w(w, ww))) * scale
-
-
-def correct(us, vs, ws, p, phi, gu, forcing, c, f12, cdiff, u, v, w, implicit: bool = True, gw=None, ww=None):
-    """Projection u = u* - f12 grad(phi), the uniform body force's velocity increment
-    forcing*g_u(z), and the pressure update p += phi - (nu f12/2) D_z phi (CaNS
-    correc.f90, updatep.f90), written in place into u, v, w, p (the state buffers: no copies,
-    and a CUDA graph's outputs are its inputs). gw, ww: ws += gw*ww first, as in divergence.
-    us = vs = ws = None: u* is in u, v, w already (each point is read before it is written)."""
-    dxi, dyi, dzci, dzfi = c["dxi"], c["dyi"], c["dzci"], c["dzfi"]
-    if us is None:
-        us, vs, ws = u, v, w
-    if gw is not None:
-        ws = ws + gw * ww.unsqueeze(1)
-    dphz = _zp_c(phi) - phi                            # zero on the top plane
-    un = us - f12 * dxi * (_xp(phi) - phi) + forcing.view(-1, 1, 1, 1) * gu
-    vn = vs - f12 * dyi * (_yp(phi) - phi)
-    wn = ws - f12 * dzci * dphz * c["wmask"]
-    if implicit:
-        flux = dphz * dzci                            # zero flux at the wall and the top
-        lap = dzfi * (flux - _zm_0(flux))
-        pn = p + phi - cdiff * lap
-    else:
-        pn = p + phi
-    u.copy_(un)
-    v.copy_(vn)
-    w.copy_(wn)
-    p.copy_(pn)
-
-
-def plane_sums(u):
-    """float64 sums over each z-plane (B, Nz), accumulated without a float64 copy of u."""
-    return u.sum(dim=(-2, -1), dtype=torch.float64)
-
-
-def max_speed(u, v, w, c):
-    """max of |u|/dx + |v|/dy + |w|/dz per flow (the convective CFL / dt)."""
-    return (u.abs() * c["dxi"] + v.abs() * c["dyi"] + w.abs() * c["dzci"]).amax(dim=(1, 2, 3))
-
-
-def _linrec(x, y):
-    """Composition of the affine maps s -> a s + b (x first): associative."""
-    return x[0] * y[0], x[1] * y[0] + y[1]
-
-
-def zmatmul(M, a, out=None):
-    """M (n x n) applied along z of a (B, n, Ny, Nx): one (n x n) @ (n x Ny Nx) GEMM per flow
-    (torch.matmul of a 2-D by a 3-D operand goes through transposed copies); out: a contiguous
-    buffer of a's shape to write into, other than a."""
-    B, n = a.shape[0], a.shape[1]
-    a2 = a.reshape(B, n, -1)
-    if B > 1 and ZMATMUL_PER_FLOW:                      # B launches of the B = 1 GEMM
-        o = torch.empty_like(a2) if out is None else out.view(B, n, -1)
-        for b in range(B):
-            torch.mm(M, a2[b], out=o[b])
-        return o.view_as(a) if out is None else out
-    if B == 1:
-        r = torch.mm(M, a2[0], out=None if out is None else out.view(n, -1))
-    else:
-        r = torch.bmm(M.expand(B, n, n), a2, out=None if out is None else out.view(B, n, -1))
-    return r.view_as(a) if out is None else out
-
-
+# ----------------------------------------------------------------------------------
+# Poisson solver (CaNS solver.f90): FFT in x and y, a z-solve per wavenumber pair
+# ----------------------------------------------------------------------------------
 def spectral_divide(gr, lam, lxy, scale: float):
     """In place, gr *= scale / (lam_k + lxy_ji), and 0 for the null mode (where the sum is 0):
     the eig Poisson's division of the spectrum, gr = view_as_real of it (B, Nz, Ny, Nx/2+1, 2)."""
@@ -744,25 +559,23 @@ class Poisson:
 
     'eig': D_zz = V diag(lam) V^-1 (from the symmetric form D^1/2 L D^-1/2), applied as
     two dense (Nz x Nz) matmuls in physical space around an FFT + pointwise division.
-    'thomas': tridiagonal solve per wavenumber pair, a loop over z (tri_sweep, eager: the
-    reference path).
-    'scan': the same Thomas sweeps written as two linear recurrences (y_k = a_k y_k-1 + b_k)
-    and evaluated by a parallel associative scan, which torch.compile turns into one
-    memory-bound kernel per sweep on the GPU (eager elsewhere).
-    'sweep': the same loop compiled when the solver is: one memory-bound kernel over the
-    wavenumber pairs, a thread per column."""
+    'sweep': the tridiagonal (Thomas) solve per wavenumber pair, tri_sweep: compiled, one
+    memory-bound kernel over the wavenumber pairs, a thread per column; eager, a loop over z."""
 
-    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False, options=None,
-                 on_the_fly: bool | None = None):
+    def __init__(self, grid: Grid, device, dtype, method: str = "eig", compiled: bool = False,
+                 on_the_fly: bool = False):
         cfg = grid.cfg
+        if method not in ("eig", "sweep"):
+            raise SolverError(f"Poisson method '{method}': choose 'eig' or 'sweep'")
         self.method, self.nx, self.ny, self.nz = method, cfg.nx, cfg.ny, cfg.nz
+        self.on_the_fly = on_the_fly and method == "eig"
         kx = np.arange(cfg.nx // 2 + 1)
         ky = np.fft.fftfreq(cfg.ny, 1.0 / cfg.ny)
         lx = (2 * np.cos(2 * np.pi * kx / cfg.nx) - 2) / grid.dx ** 2
         ly = (2 * np.cos(2 * np.pi * ky / cfg.ny) - 2) / grid.dy ** 2
         lxy = ly[:, None] + lx[None, :]                 # (Ny, Nx/2+1), <= 0
         A = grid.lap_centre("neumann")
-        rdtype = dtype
+        t = lambda a: torch.tensor(a, dtype=dtype, device=device)
         if method == "eig":
             d = np.sqrt(grid.dzf)
             S = (d[:, None] * A) / d[None, :]           # D^1/2 A D^-1/2, symmetric
@@ -772,25 +585,21 @@ class Poisson:
             lam[k0] = 0.0
             V = Q / d[:, None]                          # D^-1/2 Q
             Vi = Q.T * d[None, :]                       # Q^T D^1/2
-            self.V = torch.tensor(V, dtype=rdtype, device=device)
-            self.Vi = torch.tensor(Vi, dtype=rdtype, device=device)
+            self.V, self.Vi = t(V), t(Vi)
             self.scale = 1.0 / (cfg.nx * cfg.ny)        # the inverse FFT's 1/N, saving it a pass
-            # the argument, else the module switch (its auto, None, is off here: the Channel decides it)
-            self.on_the_fly = bool(on_the_fly if on_the_fly is not None else INV_ON_THE_FLY)
             if self.on_the_fly:
                 # the eigenvalues of D_xx + D_yy + D_zz, lam_k + lxy_ji, summed in the division's
                 # compiled kernel instead of stored (a spectrum-sized array: 2 B/pt in float32, a
                 # 14 MiB segment on the paper grid). Both terms are <= 0, so the sum does not
                 # cancel; it is exactly zero only for the null mode (lam[k0], lxy[0, 0] exact zeros)
-                self.lam = torch.tensor(lam, dtype=rdtype, device=device).view(-1, 1, 1)
-                self.lxy = torch.tensor(lxy, dtype=rdtype, device=device)
+                self.lam, self.lxy = t(lam).view(-1, 1, 1), t(lxy)
                 self._divide = torch.compile(spectral_divide, dynamic=False) if compiled else spectral_divide
             else:
                 den = lam[:, None, None] + lxy[None]
                 den[k0, 0, 0] = 1.0
                 inv = self.scale / den
                 inv[k0, 0, 0] = 0.0                     # null space -> zero volume mean
-                self.inv = torch.tensor(inv, dtype=rdtype, device=device)
+                self.inv = t(inv)
         else:
             n = cfg.nz
             lo = np.array([A[k, k - 1] if k > 0 else 0.0 for k in range(n)])
@@ -800,25 +609,16 @@ class Poisson:
             up3 = np.broadcast_to(up[:, None, None], di.shape).copy()
             # the singular (0,0) mode: pin phi[0] = 0, the mean is removed afterwards
             di[0, 0, 0], up3[0, 0, 0] = 1.0, 0.0
-            t = lambda a: torch.tensor(a, dtype=rdtype, device=device)
-            self.wz = torch.tensor(grid.dzf / grid.dzf.sum(), dtype=rdtype, device=device)
+            self.wz = t(grid.dzf / grid.dzf.sum())
             den, cp = thomas_sweeps(lo3, di, up3)
             deni = 1.0 / den
             deni[0, 0, 0] = 0.0                         # the pinned row: phi[0] of the (0,0) mode = 0
             # coefficients per wavenumber pair, (..., 1) so they broadcast over the real/imaginary
-            # pair of the spectrum's real view; one z-solve function for the three methods
-            sb = t(deni)[..., None]
+            # pair of the spectrum's real view
             scale = 1.0 / (cfg.nx * cfg.ny)             # the inverse FFT's 1/N, folded into the z-solve
-            if method == "scan":
-                pointwise = compiled and torch.device(device).type == "cuda"
-                fn = functools.partial(tri_scan, mode="pointwise" if pointwise else "generic")
-                self._zsolve = torch.compile(fn, dynamic=False) if pointwise else fn
-                self._zargs = (t(-deni * lo3)[..., None], t(deni * scale)[..., None], t(-cp)[..., None])
-            else:                                       # 'thomas': the loop, eager; 'sweep': compiled
-                self._zsolve = compiled_sweep(options, scale) if compiled and method == "sweep" else \
-                    functools.partial(tri_sweep, scale=scale)
-                z4 = lambda a: t(a).view(-1, 1, 1, 1)
-                self._zargs = (z4(lo), t(cp)[..., None], sb)
+            self._zsolve = compiled_sweep(n, scale) if compiled else \
+                functools.partial(tri_sweep, scale=scale)
+            self._zargs = (t(lo).view(-1, 1, 1, 1), t(cp)[..., None], t(deni)[..., None])
 
     def solve(self, f, overwrite: bool = False, scratch=None):
         """phi with D phi = f; overwrite=True lets the solve reuse f's memory (a temporary of
@@ -829,9 +629,7 @@ class Poisson:
             g = zmatmul(self.Vi, f, out=scratch)
             # f is not needed again: with overwrite it is the caller's temporary, and Python >= 3.11
             # hands a call its argument's only reference, so it is freed here. Then two
-            # field-sized buffers are live at once (g and its spectrum, then g and phi), not three.
-            # (It did not change the H100's resident figure: the step's peak lies
-            # elsewhere.)
+            # field-sized buffers are live at once (g and its spectrum, then g and phi), not three
             del f
             gh = torch.fft.rfft2(g)
             if self.on_the_fly:
@@ -855,77 +653,160 @@ class Poisson:
 
 
 # ----------------------------------------------------------------------------------
+# One RK3 substep (CaNS rk.f90, fillps.f90, correc.f90, updatep.f90)
+# ----------------------------------------------------------------------------------
+RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
+RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Substep:
+    """The coefficients and z-operators of one RK3 substep (substeps() builds the three). The
+    coefficients are 0-d tensors, not Python floats, so that one compiled graph serves all three
+    substeps instead of a specialisation each."""
+    f1: torch.Tensor            # gamma dt: the weight of this substep's right-hand side
+    f2: torch.Tensor            # rho dt: the previous substep's
+    f12: torch.Tensor           # (gamma + rho) dt: the pressure gradient's and the projection's
+    f12i: torch.Tensor          # 1 / f12
+    half: torch.Tensor          # f12 / 2: the explicit half of Crank-Nicolson (0 with explicit z)
+    cdiff: torch.Tensor         # nu f12 / 2: the diffusion of phi in the pressure update
+    gu: torch.Tensor            # M 1, (Nz, 1, 1): u after the z-solve of a unit uniform increment
+    gw: torch.Tensor            # cdiff M b, (Nz, 1, 1): the wall velocity's share of w after the z-solve
+    wbulk: torch.Tensor         # (Nz,) float64: U_b after the z-solve from the plane sums of u* before it
+    gu_bulk: float              # U_b of gu
+    first: bool                 # rho = 0: the previous right-hand side is not read
+    zsolve: str                 # the Crank-Nicolson z-solve: 'band', 'dense', 'sweep' or 'explicit' (none)
+    # its operators for u, v (cu) and for w (cw): band, the diagonals (2b+1, Nz, 1, 1) of the
+    # truncated inverse; dense, the inverse M (Nz, Nz); sweep, the Thomas factors (lo, cp, deni),
+    # each (Nz, 1, 1); explicit, None
+    cu: typing.Any
+    cw: typing.Any
+
+
+def substeps(g: "Grid", zsolve: str, device, dtype) -> tuple[list[Substep], int | None]:
+    """The three substeps of RK3 with the Crank-Nicolson z-solve `zsolve`, and the band's
+    half-width (None unless zsolve is 'band'). Per substep, M = (I - cdiff A)^-1 is the implicit
+    operator (A: D_zz of u, v at the centres with the no-slip ghost, of w at the faces with
+    w = w_w at the wall: D_zz w = A w + b w_w)."""
+    cfg, n = g.cfg, g.cfg.nz
+    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), device=device).to(dtype)
+    col = lambda a: t(a).view(-1, 1, 1)
+    Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
+    implicit = zsolve != "explicit"
+    cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if implicit else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
+    Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
+    band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) if zsolve == "band" else None
+    out = []
+    for (gam, rho), cd, (Mu, Mw) in zip(zip(RK_GAMMA, RK_RHO), cds, Ms):
+        f12 = (gam + rho) * cfg.dt
+        cu = cw = None
+        if zsolve == "band":
+            # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
+            keep = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= band
+            Mu, Mw = np.where(keep, Mu, 0.0), np.where(keep, Mw, 0.0)
+            cu, cw = (t(C).view(*C.shape, 1, 1) for C in (band_matrix(Mu, band), band_matrix(Mw, band)))
+        elif zsolve == "dense":
+            cu, cw = t(Mu), t(Mw)
+        elif zsolve == "sweep":
+            cu, cw = (tuple(col(x) for x in thomas_factors(np.eye(n) - cd * A)) for A in (Au, Aw))
+        gu = Mu.sum(axis=1)
+        out.append(Substep(
+            f1=t(gam * cfg.dt), f2=t(rho * cfg.dt), f12=t(f12), f12i=t(1.0 / f12),
+            half=t(0.5 * f12 if implicit else 0.0), cdiff=t(cd), gu=col(gu), gw=col(cd * Mw @ bw),
+            wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=device),
+            gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), zsolve=zsolve, cu=cu, cw=cw))
+    return out, band
+
+
+def rk_predictor(u, v, w, p, ww, r, c: Stencil, s: Substep, in_place: bool = False):
+    """The predictor of one RK3 substep (CaNS rk.f90),
+        u* = u + f1 RHS + f2 RHS_old - f12 grad p + half D_z u,
+    RHS the explicit terms and D_z u the wall-normal diffusion, whose other half the implicit
+    z-solve takes: the band solve here, the dense and sweep solves after it. One function, so
+    that the compiler fuses it and D_z u never reaches memory. r: the previous substep's RHS
+    (not read in the first substep, rho = 0); in_place: overwrite r with this substep's (one set
+    of RHS buffers lives instead of an old and a new set). Returns (u*, v*, w*, the float64
+    plane sums of u* before the z-solve, the new RHS or None when in place)."""
+    explicit = s.zsolve == "explicit"
+    ru, rv, rw, du, dv, dw = momentum_rhs(u, v, w, ww, c, explicit)
+    ruo, rvo, rwo = (0.0, 0.0, 0.0) if s.first else r
+    dpz = (_zp_c(p) - p) * c.dzci                     # zero on the top plane
+    us = u + s.f1 * ru + s.f2 * ruo - s.f12 * c.dxi * (_xp(p) - p)
+    vs = v + s.f1 * rv + s.f2 * rvo - s.f12 * c.dyi * (_yp(p) - p)
+    ws = w + s.f1 * rw + s.f2 * rwo - s.f12 * dpz * c.wmask
+    if not explicit:
+        us = us + s.half * du
+        vs = vs + s.half * dv
+        ws = ws + s.half * dw
+    rhs = (ru, rv, rw)
+    if in_place:
+        for old, new in zip(r, rhs):
+            old.copy_(new)
+        rhs = None
+    us_sum = us.sum(dim=(-2, -1), dtype=torch.float64)   # for U_b, float64 accumulation
+    if s.zsolve == "band":
+        us, vs = apply_band(s.cu, us), apply_band(s.cu, vs)
+        ws = apply_band(s.cw, ws) + s.gw * ww.unsqueeze(1)
+    return us, vs, ws, us_sum, rhs
+
+
+def divergence(u, v, w, ww, c: Stencil, scale=1.0, gw=None):
+    """Discrete divergence at cell centres (CaNS fillps.f90), times scale; gw: w += gw*w_w
+    first (the implicit solve's wall term, fused here rather than given its own pass)."""
+    if gw is not None:
+        w = w + gw * ww.unsqueeze(1)
+    return (c.dxi * (u - _xm(u)) + c.dyi * (v - _ym(v)) + c.dzfi * (w - _zm_w(w, ww))) * scale
+
+
+def correct(u, v, w, p, phi, ww, force, c: Stencil, s: Substep, star=None):
+    """The projection u = u* - f12 grad(phi), the uniform body force's velocity increment
+    force g_u(z) (force: (B,)), and the pressure update p += phi - cdiff D_z phi (CaNS
+    correc.f90, updatep.f90), written in place into u, v, w, p (the state buffers: no copies,
+    and a CUDA graph's outputs are its inputs). star: (u*, v*, w*), or None when u* is in u, v, w
+    already (each point is read before it is written). After the dense or sweep z-solve w*
+    lacks g_w w_w, added here as in divergence."""
+    us, vs, ws = (u, v, w) if star is None else star
+    if s.zsolve in ("dense", "sweep"):
+        ws = ws + s.gw * ww.unsqueeze(1)
+    dphz = _zp_c(phi) - phi                            # zero on the top plane
+    un = us - s.f12 * c.dxi * (_xp(phi) - phi) + force.view(-1, 1, 1, 1) * s.gu
+    vn = vs - s.f12 * c.dyi * (_yp(phi) - phi)
+    wn = ws - s.f12 * c.dzci * dphz * c.wmask
+    if s.zsolve != "explicit":
+        flux = dphz * c.dzci                           # zero flux at the wall and the top
+        lap = c.dzfi * (flux - _zm_0(flux))
+        pn = p + phi - s.cdiff * lap
+    else:
+        pn = p + phi
+    u.copy_(un)
+    v.copy_(vn)
+    w.copy_(wn)
+    p.copy_(pn)
+
+
+def plane_sums(u):
+    """float64 sums over each z-plane (B, Nz), accumulated without a float64 copy of u."""
+    return u.sum(dim=(-2, -1), dtype=torch.float64)
+
+
+def max_speed(u, v, w, c: Stencil):
+    """max of |u|/dx + |v|/dy + |w|/dz per flow (the convective CFL / dt)."""
+    return (u.abs() * c.dxi + v.abs() * c.dyi + w.abs() * c.dzci).amax(dim=(1, 2, 3))
+
+
+# ----------------------------------------------------------------------------------
 # The channel: state, time stepping, flow-rate forcing, sensing, energy terms
 # ----------------------------------------------------------------------------------
-# inductor options for the solver's compiled passes (benchmarks/solver_bench.py tries some,
-# e.g. a larger max_fusion_size so the predictor becomes one kernel; empty = defaults)
-COMPILE_OPTIONS: dict = {}
-SWEEP_OPTIONS: dict = {}        # extra options for the compiled Thomas sweeps only (e.g. launch tuning)
-# the predictor's float64 plane sums of u*: inside its kernel (True), or a pass of their own that
-# reads u* once more (False), which leaves the predictor a pointwise kernel, free of a reduction's
-# launch shape (benchmarks/solver_bench.py's 'psum' variants; untimed). The band and scan CN
-# solve inside the predictor, so they always sum there.
-FUSED_PLANE_SUM: bool = True
-# A flow of at least this many grid points fills the H100 on its own (the paper grid, 6.6 M): the
-# step's auto choices below differ for such flows on CUDA (H100 measurements, BENCHMARKS.md)
-BIG_FLOW_POINTS: int = 2 ** 22
-# the new right-hand sides written over the previous ones (rk_predictor's in_place): fewer live
-# bytes. None = auto: on for big flows on CUDA (H100, with INV_ON_THE_FLY: paper fp32 B=1
-# 1.851 ms/step and 60.2 B/pt against 1.865 and 62.4 off; fp64 3.304 against 3.419), off elsewhere
-# (mfu fp32 B=128 with both: 18.049 against 15.550 ms/step; RHS_IN_PLACE alone 16.210 against
-# 15.556, INV_ON_THE_FLY alone 15.499, within noise of the default, so left as it is)
-RHS_IN_PLACE: bool | None = None
-# the dense CN GEMMs write u* into the state's u, v, w (dead until the correction rewrites them)
-# instead of new buffers: 3 fields fewer live through the Poisson phase (untimed on the GPU)
-CN_IN_STATE: bool = True
-# the compiled Thomas sweeps (CN and Poisson) as one kernel (1) or as forward + back-substitution
-# kernels (2: no register pressure, twice the traffic; the 'sweep2' bench variants: H100, paper
-# fp32 B=1, 1.968 ms/step against 1.856 for one kernel)
-SWEEP_PASSES: int = 1
-# the eig Poisson's 1/(lam_k + lxy) computed in its (compiled) division kernel instead of read from
-# a stored spectrum-sized array: 2 B/pt less in float32. None = auto: as RHS_IN_PLACE (timed together
-# with it on the paper grid, alone on the mfu: see RHS_IN_PLACE)
-INV_ON_THE_FLY: bool | None = None
-# the state's u, v, w, p (and the in-place RHS) as views of one allocation (Channel.__init__):
-# 6 MiB less padding on the paper grid at B = 1 (fp32), by the caching allocator's rounding.
-# None = auto: on for big flows on CUDA (H100: paper fp32 B=1 1.939 ms/step and 59.2
-# B/pt against 1.935 and 60.2 off, one call), off elsewhere (small fields are not padded so)
-FIELD_ARENA: bool | None = None
-# zmatmul with B > 1 flows as B GEMMs of one flow each instead of one batched GEMM: a candidate
-# for the per-flow loss of a paper-grid batch stepped whole (the 'sweep+loop' bench variant;
-# untimed). Big flows are stepped one at a time (flow_chunk), which avoids that loss; this stays
-# for batched small flows, untimed
-ZMATMUL_PER_FLOW: bool = False
+# A flow of at least this many grid points fills an H100 on its own (the paper grid, 6.6 M; the
+# mfu is 0.4 M): such flows take the big-flow layout of the step (Channel, big_flow)
+BIG_FLOW_POINTS = 2 ** 22
 
 
 def big_flow(cfg: Config, device) -> bool:
-    """A flow that fills the GPU on its own (BIG_FLOW_POINTS): the auto choices for it differ."""
+    """Whether a flow fills the GPU on its own (CUDA, >= BIG_FLOW_POINTS): Channel's default layout."""
     return torch.device(device).type == "cuda" and cfg.nx * cfg.ny * cfg.nz >= BIG_FLOW_POINTS
 
 
-def compile_options() -> dict:
-    """inductor options of the compiled passes (COMPILE_OPTIONS)."""
-    return dict(COMPILE_OPTIONS)
-
-
-def sweep_options(cfg) -> dict:
-    """inductor options of the compiled Thomas sweeps: an unrolled sweep is 2-5 Nz nodes,
-    which inductor's default max_fusion_size (64) would cut into many kernels, each boundary a
-    round trip of the sweep's planes through memory. Pointwise autotuning stays on, and its
-    spill threshold is lifted. Inductor scores a launch configuration that spills more than 16
-    registers as infinitely slow. When both of its candidates spill, as a one-pass sweep over
-    Nz planes can, it keeps the first one, untimed: 512 elements on 2 warps, 8 columns a thread
-    (torch 2.13's autotune_to_one_config). Without the lifted threshold the CN sweep measured
-    95 us a field on the H100, as slow as an untuned launch, where a tuned 256-element block ran
-    at 20 us; with it (and tri_sweep's precomputed cp) the float32 CN sweep runs the paper grid
-    at 1.856 ms/step against 2.118 for the dense GEMM (H100, B = 1). Which of the two made the
-    difference is not measured. SWEEP_OPTIONS override."""
-    return {**COMPILE_OPTIONS, "max_fusion_size": 8 * cfg.nz + 64, "triton.spill_threshold": 1 << 16,
-            **SWEEP_OPTIONS}
-
-
-RK_GAMMA = (8.0 / 15.0, 5.0 / 12.0, 3.0 / 4.0)
-RK_RHO = (0.0, -17.0 / 60.0, -5.0 / 12.0)
 SCALARS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "cfl")
 HEALTH_EVERY = 50   # advance() checks the steps' scalars in groups of at most this many (on the device)
 
@@ -938,118 +819,49 @@ class Channel:
     u_d, w_d = flow.detection_plane(); s = flow.scalars()   # dict of (B,) float64
     """
 
-    def __init__(self, cfg: Config, batch: int = 1, device="cpu", dtype=torch.float64):
+    def __init__(self, cfg: Config, batch: int = 1, device="cpu", dtype=torch.float64, big: bool | None = None):
+        """big: the big-flow layout on or off; None = big_flow(cfg, device), i.e. on for the paper grid
+        on CUDA. Forcing it is for tests and benchmarks: it changes memory and speed, not the flow."""
         cfg.check()
         if batch < 1:
             raise SolverError("batch must be >= 1")
         self.cfg, self.B = cfg, batch
         self.device, self.dtype = torch.device(device), dtype
-        big = big_flow(cfg, self.device)
-        by_size = lambda switch: big if switch is None else switch   # a module switch's None: decided by size
-        # auto: a big flow one at a time (H100, paper fp32 B = 24: 43.355 ms/step in slabs of
-        # 1 flow, 1.806 a flow, against 1.865 at B = 1; the whole batch at once: 1.902 a flow on
-        # another H100; slabs of 2: 43.052, but 1.5 B/pt more and kernels of their own to compile;
-        # slabs of 4: 158.5, unexplained). Smaller flows: the whole batch (mfu B = 128: 0.121 ms a flow)
-        self.chunk = min(batch, cfg.flow_chunk) if cfg.flow_chunk > 0 else (1 if big else batch)
+        # The big-flow layout (H100 measurements, BENCHMARKS.md). A batch of big flows steps one
+        # flow at a time (paper fp32 B = 24: 1.806 ms a flow against 1.902 with the batch whole;
+        # slabs of 2 gained 0.7 % for 1.5 B/pt more and kernels of their own; smaller flows step
+        # as one batch: mfu B = 128, 0.121 ms a flow). The new right-hand sides are written over
+        # the previous ones (one set of RHS buffers lives instead of two: 12 B/pt in float32)
+        # and the eig Poisson makes 1/(lam + lxy) in its division kernel instead of reading a
+        # stored spectrum-sized array (2 B/pt): paper fp32 B = 1, 1.851 ms/step and 60.2 B/pt
+        # against 1.865 and 62.4 without both; on the mfu batch (B = 128) they were 4-16 %
+        # slower. The fields are views of one allocation, which saves the caching allocator's
+        # 1 MiB padding of each 25 MiB paper-grid field (small fields are not padded so).
+        self.big = big_flow(cfg, self.device) if big is None else bool(big)
+        self.chunk = min(batch, cfg.flow_chunk) if cfg.flow_chunk > 0 else (1 if self.big else batch)
         self.grid = g = Grid(cfg)
         on_cuda = self.device.type == "cuda"
         self.use_compile = on_cuda if cfg.compile is None else cfg.compile
         self.use_graph = on_cuda if cfg.cuda_graph is None else (cfg.cuda_graph and on_cuda)
-        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), device=self.device).to(dtype)
-        col = lambda a: t(a).view(-1, 1, 1)
         n = cfg.nz
-        dzf_next = np.append(g.dzf[1:], g.dzf[-1])
-        self.c = dict(
-            dxi=1.0 / g.dx, dyi=1.0 / g.dy, nu=cfg.nu,
-            dzfi=col(1 / g.dzf), dzci=col(1 / g.dzc),
-            dzci_m=col(np.concatenate([[1 / g.dzc_wall], 1 / g.dzc[:-1]])),
-            dzfi_p=col(1 / dzf_next),
-            # dzf_k/dzc_k and dzf_k+1/dzc_k (they sum to 2): with the 0.25 of the VV fluxes,
-            # the volume-weighted face average of u, v times the x- or y-average of w
-            rdzm=col(g.dzf / g.dzc), rdzp=col(dzf_next / g.dzc),
-            wmask=col(np.r_[np.ones(n - 1), 0.0]),
-        )
+        self.c = Stencil.of(g, self.device, dtype)
         self.dzf64 = torch.as_tensor(g.dzf, device=self.device, dtype=torch.float64)
-        # 'auto': what measured fastest. CN: the band for compiled CPU runs, the compiled sweep for
-        # compiled float32 CUDA runs, the dense GEMM elsewhere (below). Poisson: the compiled
-        # Thomas sweep on the CPU (2 threads, mfu, band CN, interleaved runs: 31-33 vs 33-38
-        # ms/step fp64, equal in fp32), the eigen basis elsewhere (H100, paper fp32 B = 1 with
-        # the CN sweep: the Poisson sweep cost 1.17 ms/step more)
-        compiled_cuda = self.use_compile and on_cuda
-        self.poisson_mode = cfg.poisson if cfg.poisson != "auto" else \
-            ("sweep" if self.use_compile and not on_cuda else "eig")
+        self.cn_mode, self.poisson_mode = choose_z_solves(cfg, self.device, dtype, self.use_compile)
         self.poisson = Poisson(g, self.device, dtype, self.poisson_mode, compiled=self.use_compile,
-                               options=sweep_options(cfg), on_the_fly=by_size(INV_ON_THE_FLY))
-        # per-substep implicit operators: M = (I - c A)^-1, the forcing profile g_u = M 1,
-        # and the wall-velocity profile g_w = c M b for w
-        Au, (Aw, bw) = g.lap_centre("dirichlet"), g.lap_face()
-        cds = [0.5 * cfg.nu * (gam + rho) * cfg.dt if cfg.implicit_z else 0.0 for gam, rho in zip(RK_GAMMA, RK_RHO)]
-        Ms = [(np.linalg.inv(np.eye(n) - cd * Au), np.linalg.inv(np.eye(n) - cd * Aw)) for cd in cds]
-        # the band measured faster on the compiled CPU (23 vs 59 ms/step fp32 mfu) but is L2-bound
-        # on the H100 (2b+1 shifted plane loads). On the H100 (paper grid, B = 1), the compiled
-        # Thomas sweep in float32: 1.856-1.858 ms/step against 2.118 for the dense GEMM; in
-        # float64 the dense GEMM: 3.386 against 4.769 for the sweep (two machines)
-        sweep32 = compiled_cuda and dtype == torch.float32
-        auto = "sweep" if sweep32 else ("band" if self.use_compile and not compiled_cuda else "dense")
-        mode = cfg.cn_solve if cfg.cn_solve != "auto" else auto
-        self.cn_mode = mode if cfg.implicit_z else "explicit"
-        self.cn_band = band_width([M for pair in Ms for M in pair], torch.finfo(dtype).eps) \
-            if self.cn_mode in ("band", "block") else None
-        self.cn_block = None
-        if self.cn_mode == "block":
-            self.cn_block = block_size(n, self.cn_band)
-            if self.cn_block is None:
-                raise SolverError(f"cn_solve='block': nz={n} has no divisor between the band half-width "
-                                  f"{self.cn_band} and nz/3; use 'dense'")
-        self.rk = []
-        for (gam, rho), cd, (Mu, Mw) in zip(zip(RK_GAMMA, RK_RHO), cds, Ms):
-            f12 = (gam + rho) * cfg.dt
-            if self.cn_band is not None:
-                # the operators as applied: the truncated band (U_b and g_w stay consistent with it)
-                keep = np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= self.cn_band
-                Mu, Mw = np.where(keep, Mu, 0.0), np.where(keep, Mw, 0.0)
-                if self.cn_mode == "band":
-                    Cu, Cw = band_matrix(Mu, self.cn_band), band_matrix(Mw, self.cn_band)
-            gu = Mu.sum(axis=1)
-            # the coefficients are 0-d tensors, not Python floats, so one compiled graph
-            # serves all three substeps instead of one specialisation each
-            s = dict(
-                f1=t(gam * cfg.dt), f2=t(rho * cfg.dt), f12=t(f12), f12i=t(1.0 / f12),
-                half=t(0.5 * f12 if cfg.implicit_z else 0.0), cdiff=t(cd),
-                Mu=t(Mu), Mw=t(Mw), gu=col(gu), gw=col(cd * Mw @ bw),
-                wbulk=torch.as_tensor(Mu.T @ g.dzf / cfg.lz, device=self.device),
-                gu_bulk=float(np.sum(gu * g.dzf) / cfg.lz), first=(rho == 0.0), cn=None)
-            if self.cn_block is not None:
-                s["Mub"], s["Mwb"] = (tuple(t(m) for m in block_matrix(M, self.cn_block)) for M in (Mu, Mw))
-            elif self.cn_band is not None:
-                s["cn"] = ("band", t(Cu).view(*Cu.shape, 1, 1), t(Cw).view(*Cw.shape, 1, 1), s["gw"])
-            elif self.cn_mode == "sweep":
-                # not fused into the predictor: its own compiled kernel (one graph serves u, v,
-                # w and the three substeps), so the ~2 Nz-statement sweep is compiled once and
-                # reads a materialised u* plane by plane instead of inlining the predictor's stencil
-                co = lambda T: tuple(col(x) for x in thomas_factors(T))
-                s["sweep"] = (co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw))
-            elif self.cn_mode == "scan":
-                smode = "pointwise" if self.use_compile and on_cuda else "generic"
-                co = lambda T: tuple(col(x) for x in thomas_coefficients(T))
-                s["cn"] = ("scan", co(np.eye(n) - cd * Au), co(np.eye(n) - cd * Aw), s["gw"], smode)
-            self.rk.append(s)
+                               on_the_fly=self.big)
+        self.rk, self.cn_band = substeps(g, self.cn_mode, self.device, dtype)
         shape = (batch, n, cfg.ny, cfg.nx)
-        # k zeroed fields of b flows; with FIELD_ARENA views of one allocation. The caching allocator
-        # rounds a segment of > 10 MiB up to 2 MiB; a paper-grid fp32 field is 25 MiB, so separate
-        # fields each hold 1 MiB of padding (0.16 B/pt at B = 1)
-        arena = by_size(FIELD_ARENA)
+        # k zeroed fields of b flows; big: views of one allocation (the caching allocator rounds a
+        # segment of > 10 MiB up to 2 MiB)
         def fields(k, b):
-            if arena:
+            if self.big:
                 return torch.zeros((k, b) + shape[1:], device=self.device, dtype=dtype).unbind(0)
             return tuple(torch.zeros((b,) + shape[1:], device=self.device, dtype=dtype) for _ in range(k))
         self.u, self.v, self.w, self.p = fields(4, batch)
         # the RK3 right-hand sides, carried between substeps (not between steps: the first
         # substep does not read them, so they are no part of the state or of a restart):
-        # replaced each substep, or buffers overwritten when RHS_IN_PLACE (the module switches
-        # are read here, once)
-        self.rhs_in_place = by_size(RHS_IN_PLACE)
-        self.fused_plane_sum, self.cn_in_state = FUSED_PLANE_SUM, CN_IN_STATE
+        # replaced each substep, or buffers overwritten in place (big)
+        self.rhs_in_place = self.big
         # (one slab's worth: a slab's RHS is dead once the slab has stepped)
         self._r = fields(3, self.chunk) if self.rhs_in_place else (None, None, None)
         self.ww = torch.zeros((batch, cfg.ny, cfg.nx), device=self.device, dtype=dtype)
@@ -1073,10 +885,10 @@ class Channel:
             # one process may build channels of several shapes (benchmarks, evaluation):
             # each is a guarded specialisation, so allow more than the default 8
             torch._dynamo.config.recompile_limit = max(64, torch._dynamo.config.recompile_limit)
-            comp = functools.partial(torch.compile, dynamic=False, options=compile_options() or None)
+            comp = functools.partial(torch.compile, dynamic=False)
             self._pred, self._div, self._corr = comp(rk_predictor), comp(divergence), comp(correct)
             self._speedf, self._psum = comp(max_speed), comp(plane_sums)
-            self._cnz = compiled_sweep(sweep_options(cfg))
+            self._cnz = compiled_sweep(n)
         self.stats = Statistics(self)
 
     # ---- initial fields -----------------------------------------------------------
@@ -1115,9 +927,10 @@ class Channel:
         """Make (u, v, w) discretely divergence-free (pressure untouched)."""
         phi = self.poisson.solve(divergence(self.u, self.v, self.w, self.ww, self.c))
         z = torch.zeros(self.B, device=self.device, dtype=self.dtype)
-        # in place (the buffers may be graph inputs); the pressure update goes to a scratch copy
-        correct(self.u, self.v, self.w, self.p.clone(), phi, 0.0, z, self.c, 1.0, 0.0,
-                self.u, self.v, self.w, implicit=False)
+        # the correction with f12 = 1, no force and no diffusion of phi, in place (the buffers
+        # may be graph inputs); the pressure update goes to a scratch copy
+        s = dataclasses.replace(self.rk[0], f12=1.0, gu=0.0, zsolve="explicit")
+        correct(self.u, self.v, self.w, self.p.clone(), phi, self.ww, z, self.c, s)
         self.refresh()
 
     def _hold_bulk(self):
@@ -1146,7 +959,7 @@ class Channel:
         self.ww.copy_(ww - mean.to(self.dtype).view(-1, 1, 1))
 
     # ---- time stepping ----------------------------------------------------------------
-    def _substep(self, s, st):
+    def _substep(self, s: Substep, st):
         """One RK3 substep of the flows in `st` (views of a slab of the batch), in place in the
         state; st.r: the RHS carried to the next substep. Returns the bulk increment f12*F
         (float64, (flows,)) that counts as pressure gradient."""
@@ -1160,53 +973,42 @@ class Channel:
         cans = cfg.forcing == "cans"
         if cans:                                         # the wall plane's mean, before u* may overwrite u
             u0 = u[:, 0].mean(dim=(-2, -1), dtype=torch.float64)
-        us, vs, ws, us_sum, rhs = self._pred(u, v, w, p, ww, *st.r, c, s["f1"], s["f2"], s["f12"], s["half"],
-                                             s["cn"], not cfg.implicit_z, s["first"],
-                                             self.fused_plane_sum or s["cn"] is not None, self.rhs_in_place)
+        us, vs, ws, us_sum, rhs = self._pred(u, v, w, p, ww, st.r, c, s, self.rhs_in_place)
         if rhs is not None:
             st.r = rhs                                   # the previous set is freed here
-        if us_sum is None:                               # u* before the z-solve: the sweep/GEMM follow
-            us_sum = self._psum(us)
         # U_b after the implicit solve, from the plane means before it (M acts in z only):
         # float64 and free of the solve's float32 rounding (elementwise products and sums:
         # a (B, n) @ (n,) matvec launches a split-K GEMM of ~13 us)
-        ub = (us_sum * s["wbulk"]).sum(-1) / (cfg.nx * cfg.ny)
-        gw = None
-        if cfg.implicit_z and s["cn"] is None:
-            if self.cn_mode == "sweep":
-                su, sw = s["sweep"]
-                # one at a time, so each input is freed before the next output is allocated
-                us = self._cnz(us, *su)
-                vs = self._cnz(vs, *su)
-                ws = self._cnz(ws, *sw)
-            else:                                        # the dense or the block GEMMs
-                mm, Mu, Mw = (zmatmul_block, s["Mub"], s["Mwb"]) if self.cn_block is not None else \
-                    (zmatmul, s["Mu"], s["Mw"])
-                # the state's u, v, w are dead from the predictor to the correction, which
-                # writes them without reading them: the GEMMs write u* there, so u*, v*, w* hold
-                # no buffers of their own through the Poisson phase (3 fields: 12 B/pt in fp32)
-                out = (u, v, w) if self.cn_in_state else (None, None, None)
-                us = mm(Mu, us, out[0])
-                vs = mm(Mu, vs, out[1])
-                ws = mm(Mw, ws, out[2])
-            gw = s["gw"]                                 # + g_w w_w, fused into the next two passes
+        ub = (us_sum * s.wbulk).sum(-1) / (cfg.nx * cfg.ny)
+        if s.zsolve == "sweep":
+            # one at a time, so each input is freed before the next output is allocated
+            us = self._cnz(us, *s.cu)
+            vs = self._cnz(vs, *s.cu)
+            ws = self._cnz(ws, *s.cw)
+        elif s.zsolve == "dense":
+            # the state's u, v, w are dead from the predictor to the correction, which writes
+            # them without reading them: the GEMMs write u* there, so u*, v*, w* hold no buffers
+            # of their own through the Poisson phase (3 fields: 12 B/pt in fp32)
+            us = zmatmul(s.cu, us, u)
+            vs = zmatmul(s.cu, vs, v)
+            ws = zmatmul(s.cw, ws, w)
+        # after these two z-solves w* lacks g_w w_w, fused into the next two passes
+        gw = s.gw if s.zsolve in ("dense", "sweep") else None
         if cans:
             # CaNS: f = 1 - <u*>, u* with the whole explicit z-diffusion D u, i.e. the predictor's u*
             # (which holds half of it) plus the other half; the volume mean of D u is the wall term
             # -2 nu <u_0> / (dzf_0 H) (the interior fluxes cancel, the symmetry plane has none)
             ubs = (us_sum * self.dzf64).sum(-1) / (cfg.nx * cfg.ny * cfg.lz)
-            inc = 1.0 - (ubs - s["half"].double() * (2 * cfg.nu / (self.grid.dzf[0] * cfg.lz)) * u0)
+            inc = 1.0 - (ubs - s.half.double() * (2 * cfg.nu / (self.grid.dzf[0] * cfg.lz)) * u0)
         else:
             # uniform body force F holding U_b = 1: its velocity increment is f12 F g_u(z)
-            inc = (1.0 - ub) / s["gu_bulk"]              # = f12 F
+            inc = (1.0 - ub) / s.gu_bulk                 # = f12 F
         # without u* in the state, the state's u is dead until the correction: the Poisson's scratch
-        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s["f12i"], gw), overwrite=True,
+        phi = self.poisson.solve(self._div(us, vs, ws, ww, c, s.f12i, gw), overwrite=True,
                                  scratch=None if us is u else u)
-        if us is u:                                      # u* in the state: the correction updates it in place
-            us = vs = ws = None
-        self._corr(us, vs, ws, p, phi, s["gu"], inc.to(self.dtype), c, s["f12"], s["cdiff"], u, v, w,
-                   cfg.implicit_z, gw, ww)
-        del us, vs, ws, phi
+        star = None if us is u else (us, vs, ws)         # u* in the state: the correction updates it in place
+        self._corr(u, v, w, p, phi, ww, inc.to(self.dtype), c, s, star)
+        del us, vs, ws, star, phi
         # U_b of the new state (in place: graph-safe)
         st.ub.copy_(self._bulk(u))
         return inc if cans else inc + defect            # CaNS counts all of f in dp/dx
@@ -1221,7 +1023,7 @@ class Channel:
     def _step_impl(self):
         # the batch in slabs of flow_chunk flows, one after the other: each slab's intermediates
         # (the RK right-hand sides, u*, the Poisson's) are freed before the next slab allocates
-        # its own, so the scratch is one slab's; without RHS_IN_PLACE the RHS lives only in the step
+        # its own, so the scratch is one slab's; unless written in place, the RHS lives only in the step
         forces = []
         for lo in range(0, self.B, self.chunk):
             st = self._slab(lo, min(lo + self.chunk, self.B))
@@ -1350,15 +1152,15 @@ class Channel:
         (pumping + pressure + advection - dissipation) is dE/dt."""
         c = self.c
         ru, rv, rw, du, dv, dw = momentum_rhs(self.u, self.v, self.w, self.ww, c, False)
-        ra, rva, rwa = momentum_rhs(self.u, self.v, self.w, self.ww, {**c, "nu": 0.0}, False)[:3]
+        ra, rva, rwa = momentum_rhs(self.u, self.v, self.w, self.ww, dataclasses.replace(c, nu=0.0), False)[:3]
         dzc = torch.as_tensor(self.grid.dzc, device=self.device, dtype=torch.float64).clone()
         dzc[-1] = 0.0
         m = lambda a: a.mean(dim=(-2, -1), dtype=torch.float64)
         dot = lambda a, b, cc: (m(self.u * a) + m(self.v * b)) @ self.dzf64 + m(self.w * cc) @ dzc
         adv = dot(ra, rva, rwa) / self.cfg.lz
         diff = dot(ru - ra + du, rv - rva + dv, rw - rwa + dw) / self.cfg.lz
-        dpz = (_zp_c(self.p) - self.p) * c["dzci"]
-        gp = dot(c["dxi"] * (_xp(self.p) - self.p), c["dyi"] * (_yp(self.p) - self.p), dpz * c["wmask"])
+        dpz = (_zp_c(self.p) - self.p) * c.dzci
+        gp = dot(c.dxi * (_xp(self.p) - self.p), c.dyi * (_yp(self.p) - self.p), dpz * c.wmask)
         return dict(advection=adv, pressure=-gp / self.cfg.lz, dissipation=-diff,
                     pumping=-self._scal[:, 0] * self.bulk_velocity())
 
@@ -1378,9 +1180,6 @@ class Channel:
         """Pressure at the first cell centre (B, Ny, Nx): the discrete wall pressure of the
         energy budget (the Neumann ghost equals it)."""
         return self.p[:, 0]
-
-    def z_plus(self, u_tau: float) -> tuple[np.ndarray, np.ndarray]:
-        return self.grid.zc * u_tau / self.cfg.nu, self.grid.zf * u_tau / self.cfg.nu
 
     # ---- state for checkpoints ------------------------------------------------------
     def state(self) -> dict:
@@ -1465,7 +1264,7 @@ class Statistics:
 
 
 # ----------------------------------------------------------------------------------
-# I/O: HDF5 restart files (+ XDMF sidecar) and CaNS binary restart files
+# I/O: HDF5 restart files (+ XDMF sidecar), grid files, CaNS binary restart files
 # ----------------------------------------------------------------------------------
 def atomic_write(path, write, fsync: bool = False):
     """Write the file at `path` whole or not at all: write(tmp) writes it under the temporary name
@@ -1583,6 +1382,75 @@ def load_field(path: str) -> dict:
         out["ww"] = np.zeros((shp[0], shp[2], shp[3]))
     out["grid"] = read_grid(path, shp[1], float(out["config"].get("lz", 1.0)))
     return out
+
+
+def read_grid(path: str, nz: int | None = None, lz: float = 1.0) -> dict:
+    """Read a wall-normal grid: {zf (nz+1 faces), dzf (nz widths), zc (nz centres)}, float64.
+    path: CaNS's grid.bin (stream of dzc, dzf, zc, zf over k = 1..nz; zf[0] = 0 is implicit) or
+    grid.out (text rows 0, zf, zc, dzf, dzc over k = 0..nz+1): dzf and zc as CaNS has them (CaNS
+    sums zf and zc up from the widths, so diff(zf) need not equal its dzf to the last bit);
+    a field file of save_field (.h5, grid/zf and grid/dzf); a .npy or text file of the nz+1 faces
+    (dzf = diff(zf), zc the face midpoints). nz: the expected cell count (None: from the file)."""
+    name = os.path.basename(path)
+    if not os.path.isfile(path):
+        raise SolverError(f"grid file not found: {path}")
+    zc = dzf = None
+    try:
+        if path.endswith(".bin"):
+            raw = np.fromfile(path, dtype=np.float64)
+            n = raw.size // 4 if nz is None else nz
+            if n < 1 or raw.size != 4 * n:
+                raise SolverError(f"grid file {name}: {raw.size} float64 values, expected 4 nz = {4 * n} "
+                                  "(CaNS grid.bin: dzc, dzf, zc, zf over k = 1..nz)")
+            dzf, zc = raw[n:2 * n].copy(), raw[2 * n:3 * n].copy()
+            zf = np.concatenate([[0.0], raw[3 * n:]])
+        elif path.endswith((".h5", ".hdf5")):
+            import h5py
+            with h5py.File(path, "r") as h:
+                zf = np.asarray(h["grid/zf"], dtype=np.float64)
+                dzf = np.asarray(h["grid/dzf"], dtype=np.float64) if "grid/dzf" in h else None
+                zc = np.asarray(h["grid/zc"], dtype=np.float64) if "grid/zc" in h else None
+        elif path.endswith(".npy"):
+            zf = np.load(path, allow_pickle=False).astype(np.float64)
+        else:
+            a = np.loadtxt(path, dtype=np.float64, ndmin=2)
+            if a.shape[1] == 5:                          # CaNS grid.out, k = 0..nz+1
+                zf, zc, dzf = a[:-1, 1].copy(), a[1:-1, 2].copy(), a[1:-1, 3].copy()
+            elif a.shape[1] == 1 or a.shape[0] == 1:
+                zf = a.reshape(-1)
+            else:
+                raise SolverError(f"grid file {name}: {a.shape[0]}x{a.shape[1]} table; expected one face per "
+                                  "line or CaNS's grid.out (5 columns)")
+    except SolverError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise SolverError(f"unreadable grid file {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    if zf.ndim != 1:
+        raise SolverError(f"grid file {name}: expected a one-dimensional list of faces")
+    n = zf.size - 1 if nz is None else nz
+    zf = check_faces(zf, n, lz, f"grid file {name}")
+    for what, a in (("dzf", dzf), ("zc", zc)):
+        if a is not None and a.shape != (n,):
+            raise SolverError(f"grid file {name}: {what} has {a.size} values, expected nz = {n}")
+    if dzf is None:
+        dzf = np.diff(zf)
+    elif not (np.all(dzf > 0) and np.allclose(np.cumsum(dzf), zf[1:], rtol=0, atol=1e-12 * lz)):
+        raise SolverError(f"grid file {name}: cell widths dzf do not add up to the faces zf")
+    if zc is None:
+        zc = 0.5 * (zf[:-1] + zf[1:])
+    elif not np.allclose(zc, 0.5 * (zf[:-1] + zf[1:]), rtol=0, atol=1e-12 * lz):
+        raise SolverError(f"grid file {name}: cell centres zc are not midway between the faces")
+    return dict(zf=zf, dzf=dzf, zc=zc)
+
+
+def write_grid(path: str, grid: "Grid"):
+    """Write a grid as CaNS's grid.bin (dzc, dzf, zc, zf over k = 1..nz, float64 stream), which
+    read_grid (and Config.grid_file) reads back exactly."""
+    def write(tmp):
+        with open(tmp, "wb") as fh:
+            for a in (grid.dzc, grid.dzf, grid.zc, grid.zf[1:]):
+                fh.write(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    atomic_write(path, write)
 
 
 def write_cans(path: str, flow: Channel, member: int = 0, layout: str = "single"):
@@ -1977,8 +1845,8 @@ class RunArgs:
                           "U_b ~1e-10 off)", choices=("exact", "cans"))
     explicit_z: bool = option(False, "treat wall-normal diffusion explicitly (default: Crank-Nicolson)")
     poisson: str = option("auto", "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig "
-                          "(dense eigen-basis), sweep (Thomas, compiled with the solver), thomas (eager loop) or scan "
-                          "(associative scans)", choices=("auto", "eig", "sweep", "thomas", "scan"))
+                          "(dense eigen-basis) or sweep (Thomas, compiled with the solver, else a loop over z)",
+                          choices=("auto", "eig", "sweep"))
     compile: bool = option(False, "torch.compile the stencils on the CPU as well (always on with CUDA); pays off "
                            "after a few hundred steps")
     flow_chunk: int = option(0, "flows per pass of the step's kernels, the batch stepped slab after slab; 0 = auto "

@@ -21,8 +21,8 @@ def small(**kw):
     return S.Config(**base)
 
 
-def random_flow(cfg, batch=1, seed=0, amp=0.2, dtype=F64):
-    f = S.Channel(cfg, batch=batch, dtype=dtype)
+def random_flow(cfg, batch=1, seed=0, amp=0.2, dtype=F64, big=None):
+    f = S.Channel(cfg, batch=batch, dtype=dtype, big=big)
     f.init_laminar(noise=amp, vortices=amp, seed=seed)
     return f
 
@@ -100,23 +100,25 @@ def _poisson_error(n, method):
 def test_poisson_second_order_and_methods_agree():
     e = [_poisson_error(n, "eig") for n in (8, 16, 32)]
     assert e[0] / e[1] > 3.3 and e[1] / e[2] > 3.6, e
-    assert abs(_poisson_error(16, "thomas") - e[1]) < 1e-10
+    assert abs(_poisson_error(16, "sweep") - e[1]) < 1e-10
 
 
-@pytest.mark.parametrize("method", ["thomas", "scan", "sweep"])
-def test_poisson_methods_identical_on_random_rhs(method):
-    """Thomas (loop over z) and Thomas as associative scans (the GPU variant; eager here)
-    equal the eigen-basis solve."""
+@pytest.mark.parametrize("compiled", [False, True])
+def test_poisson_methods_identical_on_random_rhs(compiled):
+    """The Thomas sweep per wavenumber pair (a loop over z eager, one unrolled kernel compiled)
+    equals the eigen-basis solve."""
     cfg = small(nx=8, ny=12, nz=10)
     g = S.Grid(cfg)
     f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64)
     f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 96)
     a = S.Poisson(g, "cpu", F64, "eig").solve(f)
-    b = S.Poisson(g, "cpu", F64, method).solve(f)
+    b = S.Poisson(g, "cpu", F64, "sweep", compiled=compiled).solve(f)
     assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
+    with pytest.raises(S.SolverError, match="Poisson method"):
+        S.Poisson(g, "cpu", F64, "thomas")
 
 
-@pytest.mark.parametrize("method", ["eig", "sweep", "scan"])
+@pytest.mark.parametrize("method", ["eig", "sweep"])
 def test_poisson_float32_accuracy_on_stretched_grid(method):
     """In float32 every z-solve stays at round-off of the float64 solve on the paper's z-grid
     (gr 1.8, 100 cells), the low wavenumbers included: pivots made in the working precision
@@ -133,8 +135,8 @@ def test_poisson_float32_accuracy_on_stretched_grid(method):
 
 @pytest.mark.parametrize("dtype,compiled,tol", [(F64, False, 1e-13), (torch.float32, False, 2e-6),
                                                (torch.float32, True, 2e-6)])
-def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, tol):
-    """INV_ON_THE_FLY: the eig solve's 1/(lam + lxy) made in the division kernel gives the
+def test_poisson_inverse_on_the_fly_equals_stored(dtype, compiled, tol):
+    """on_the_fly (big flows): the eig solve's 1/(lam + lxy) made in the division kernel gives the
     stored inverse's solution (paper z-grid, float32 against float64), the null mode included:
     the solution keeps zero volume mean."""
     cfg = S.Config(**{**S.Config.preset("paper").__dict__, "nx": 16, "ny": 8})
@@ -143,8 +145,7 @@ def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, 
     f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64, generator=gen)
     f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 128)
     ref = S.Poisson(g, "cpu", F64, "eig").solve(f)
-    monkeypatch.setattr(S, "INV_ON_THE_FLY", True)
-    ps = S.Poisson(g, "cpu", dtype, "eig", compiled=compiled)
+    ps = S.Poisson(g, "cpu", dtype, "eig", compiled=compiled, on_the_fly=True)
     assert ps.on_the_fly and not hasattr(ps, "inv")
     p = ps.solve(f.to(dtype)).double()
     assert float((p - ref).abs().max() / ref.abs().max()) < tol
@@ -152,14 +153,14 @@ def test_poisson_inverse_on_the_fly_equals_stored(monkeypatch, dtype, compiled, 
     assert float(mean.abs().max()) < 1e3 * tol
 
 
-def test_zmatmul_per_flow_equals_batched(monkeypatch):
-    """ZMATMUL_PER_FLOW (B GEMMs of one flow) gives the batched GEMM's product, into a given
-    buffer and into a new one (the flow: test_kernel_layout_switches_keep_the_flow)."""
+@pytest.mark.parametrize("batch", [1, 3])
+def test_zmatmul_applies_the_matrix_along_z(batch):
+    """zmatmul (one GEMM of one flow, a batched GEMM of several) gives M a along z, into a
+    given buffer and into a new one."""
     gen = torch.Generator().manual_seed(2)
     M = torch.randn(10, 10, dtype=F64, generator=gen)
-    a = torch.randn(3, 10, 4, 6, dtype=F64, generator=gen)
+    a = torch.randn(batch, 10, 4, 6, dtype=F64, generator=gen)
     ref = torch.einsum("kl,blyx->bkyx", M, a)
-    monkeypatch.setattr(S, "ZMATMUL_PER_FLOW", True)
     out = torch.empty_like(a)
     assert S.zmatmul(M, a, out) is out
     assert torch.allclose(out, ref, atol=1e-13) and torch.allclose(S.zmatmul(M, a), ref, atol=1e-13)
@@ -254,17 +255,16 @@ def test_batch_member_equals_single_run():
         assert torch.allclose(getattr(fb, k)[1], getattr(f1, k)[0], atol=1e-13, rtol=0), k
 
 
-@pytest.mark.parametrize("cn,comp,in_place", [("dense", False, False), ("dense", False, True), ("sweep", False, False),
-                                              ("sweep", False, True), ("sweep", True, True)])   # compiled: the CUDA default
-def test_flow_chunk_slabs_equal_the_whole_batch(monkeypatch, cn, comp, in_place):
+@pytest.mark.parametrize("cn,comp,big", [("dense", False, False), ("dense", False, True), ("sweep", False, False),
+                                         ("sweep", False, True), ("sweep", True, True)])   # compiled: the CUDA default
+def test_flow_chunk_slabs_equal_the_whole_batch(cn, comp, big):
     """Stepping the batch in slabs of flow_chunk flows (3 = 2 + 1 and 1 + 1 + 1) computes the
-    vectorised batch's flow and scalars, with the RHS returned or written in place; also
+    vectorised batch's flow and scalars, with the RHS returned or (big) written in place; also
     through the compiled passes (the slabs are views at storage offsets, as on CUDA)."""
-    monkeypatch.setattr(S, "RHS_IN_PLACE", in_place)
     out = []
-    for chunk in (0, 2, 1):
-        f = random_flow(small(cn_solve=cn, flow_chunk=chunk, compile=comp), batch=3, seed=6)
-        assert f.chunk == (3 if chunk == 0 else chunk)
+    for chunk in (3, 2, 1):
+        f = random_flow(small(cn_solve=cn, flow_chunk=chunk, compile=comp), batch=3, seed=6, big=big)
+        assert f.chunk == chunk and f.rhs_in_place == big
         f.set_wall_velocity(random_wall(f.cfg, batch=3))
         f.advance(4)
         out.append([getattr(f, k).clone() for k in "uvwp"] + [f.pop_log()["dpdx"], f._ub.clone()])
@@ -276,18 +276,36 @@ def test_flow_chunk_slabs_equal_the_whole_batch(monkeypatch, cn, comp, in_place)
 
 
 def test_auto_choices_for_big_flows():
-    """flow_chunk = 0, RHS_IN_PLACE = INV_ON_THE_FLY = FIELD_ARENA = None: one flow at a time,
-    the RHS in place, the inverse eigenvalues on the fly and the fields in one allocation only
-    for flows of >= BIG_FLOW_POINTS on CUDA; a CPU channel keeps the vectorised batch, the
-    stored inverse and separate fields."""
+    """flow_chunk = 0 and big = None: one flow at a time, the RHS in place, the inverse
+    eigenvalues on the fly and the fields in one allocation only for flows of >= BIG_FLOW_POINTS
+    on CUDA; a CPU channel keeps the vectorised batch, the stored inverse and separate fields,
+    and big=True forces the big-flow layout on it."""
     paper, mfu = S.Config.preset("paper"), S.Config.preset("mfu")
     assert S.big_flow(paper, "cuda") and not S.big_flow(mfu, "cuda") and not S.big_flow(paper, "cpu")
-    f = S.Channel(small(), batch=3)
-    assert S.RHS_IN_PLACE is None and S.INV_ON_THE_FLY is None and S.FIELD_ARENA is None
     assert S.Config().flow_chunk == 0
-    assert f.chunk == 3 and not f.rhs_in_place and not f.poisson.on_the_fly
-    assert len({a.untyped_storage().data_ptr() for a in (f.u, f.v, f.w, f.p)}) == 4   # no arena
+    for big in (None, True):
+        f = S.Channel(small(), batch=3, big=big)
+        on = big is True
+        assert f.big == on and f.chunk == (1 if on else 3) and f.rhs_in_place == on and f.poisson.on_the_fly == on
+        assert len({a.untyped_storage().data_ptr() for a in (f.u, f.v, f.w, f.p)}) == (1 if on else 4)   # arena
     assert S.Channel(small(flow_chunk=5), batch=3).chunk == 3
+
+
+def test_auto_z_solves_per_device_and_precision():
+    """choose_z_solves, the one place 'auto' is resolved: compiled CUDA takes the CN sweep in float32
+    and the dense CN in float64 with the eig Poisson; compiled CPU the band CN and the sweep
+    Poisson; eager, anywhere, the dense CN and eig. An explicit choice wins; explicit_z has no CN."""
+    cfg = small()
+    for device in ("cpu", "cuda"):
+        for dtype in (torch.float32, F64):
+            for compiled in (False, True):
+                want = ("dense", "eig")
+                if compiled:
+                    want = ("band", "sweep") if device == "cpu" else \
+                        ("sweep" if dtype == torch.float32 else "dense", "eig")
+                assert S.choose_z_solves(cfg, device, dtype, compiled) == want, (device, dtype, compiled)
+    assert S.choose_z_solves(small(cn_solve="sweep", poisson="sweep"), "cuda", F64, True) == ("sweep", "sweep")
+    assert S.choose_z_solves(small(implicit_z=False), "cuda", torch.float32, True) == ("explicit", "eig")
 
 
 def test_solver_sets_small_cublas_workspaces_unless_the_user_did():
@@ -303,18 +321,17 @@ def test_solver_sets_small_cublas_workspaces_unless_the_user_did():
         assert out.stdout.strip() == want
 
 
-def test_field_arena_views_one_allocation(monkeypatch):
-    """FIELD_ARENA: u, v, w, p are views of one allocation and the in-place RHS of another
+def test_field_arena_views_one_allocation():
+    """The big-flow layout: u, v, w, p are views of one allocation and the in-place RHS of another
     (one slab's size), and the flow is bitwise the one of separate fields."""
-    monkeypatch.setattr(S, "RHS_IN_PLACE", True)
     out = []
-    for arena in (False, True):
-        monkeypatch.setattr(S, "FIELD_ARENA", arena)
-        f = random_flow(small(flow_chunk=2), batch=3, seed=7)
+    for big in (False, True):
+        f = random_flow(small(flow_chunk=2), batch=3, seed=7, big=big)
         ptrs = {a.untyped_storage().data_ptr() for a in (f.u, f.v, f.w, f.p)}
-        rptrs = {a.untyped_storage().data_ptr() for a in f._r}
-        assert (len(ptrs), len(rptrs)) == ((1, 1) if arena else (4, 3))
-        assert f._r[0].shape[0] == 2 and all(a.is_contiguous() for a in (f.u, f.v, f.w, f.p, *f._r))
+        assert len(ptrs) == (1 if big else 4) and all(a.is_contiguous() for a in (f.u, f.v, f.w, f.p))
+        if big:
+            assert len({a.untyped_storage().data_ptr() for a in f._r}) == 1
+            assert f._r[0].shape[0] == 2 and all(a.is_contiguous() for a in f._r)
         f.set_wall_velocity(random_wall(f.cfg, batch=3))
         f.advance(4)
         out.append([getattr(f, k).clone() for k in "uvwp"] + [f.pop_log()["dpdx"]])
@@ -517,11 +534,10 @@ def test_cli_resume_equals_uninterrupted(tmp_path):
     assert np.array_equal(pa["uu"], pb["uu"]) and np.array_equal(pa["U"], pb["U"])
 
 
-@pytest.mark.parametrize("mode", ["band", "block", "scan", "sweep"])
+@pytest.mark.parametrize("mode", ["band", "sweep"])
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 2e-6)])
-def test_banded_and_scan_crank_nicolson_equal_dense(mode, dtype, tol):
-    """The truncated-band CN inverse (as a stencil, or as block-tridiagonal GEMMs over
-    overlapping z-windows) and the associative-scan Thomas solve are the dense inverse to
+def test_banded_and_sweep_crank_nicolson_equal_dense(mode, dtype, tol):
+    """The truncated-band CN inverse (a stencil) and the Thomas sweep are the dense inverse to
     round-off."""
     cfg = small(nz=40, gr=1.8, dt=0.0085)
     out = []
@@ -534,21 +550,6 @@ def test_banded_and_scan_crank_nicolson_equal_dense(mode, dtype, tol):
         [np.linalg.inv(np.eye(40) - 1e-6 * S.Grid(cfg).lap_centre("dirichlet"))], 2.2e-16) < 39
     for a, b in zip(out[0], out[1]):
         assert (a - b).abs().max() < tol * max(1.0, float(b.abs().max())), (a - b).abs().max()
-
-
-def test_block_crank_nicolson_blocks_and_refusal():
-    """block_matrix puts every band entry of M into its z-window (the windowed product is M a
-    exactly), and a grid whose nz has no block size is refused with a clear error."""
-    rng = np.random.default_rng(0)
-    n, b, s = 12, 3, 4
-    M = np.where(np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= b, rng.standard_normal((n, n)), 0.0)
-    a = torch.tensor(rng.standard_normal((2, n, 3, 2)))
-    out = torch.empty_like(a)
-    S.zmatmul_block(tuple(torch.tensor(m) for m in S.block_matrix(M, s)), a, out)
-    assert torch.allclose(out, torch.einsum("kj,bjyx->bkyx", torch.tensor(M), a), atol=1e-13)
-    assert S.block_size(12, 3) == 3 and S.block_size(12, 5) is None and S.block_size(100, 9) == 10
-    with pytest.raises(S.SolverError, match="no divisor"):
-        S.Channel(small(nz=17, dt=0.0085, cn_solve="block"))
 
 
 def test_reset_member_after_blowup_is_clean():
@@ -570,7 +571,7 @@ def test_reset_member_after_blowup_is_clean():
 
 
 
-@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep"), ("dense", "eig"), ("block", "eig")])
+@pytest.mark.parametrize("cn,poisson", [("auto", "auto"), ("sweep", "sweep"), ("dense", "eig")])
 def test_compiled_path_equals_eager(cn, poisson):
     """The GPU code path (torch.compile'd fused stencils, in-place state updates; the banded CN
     and sweep Poisson of compiled CPU runs, the unrolled Thomas sweeps, or the dense CN GEMM
@@ -588,42 +589,28 @@ def test_compiled_path_equals_eager(cn, poisson):
         assert (a - b).abs().max() < 1e-12 * max(1.0, float(b.abs().max()))
 
 
-@pytest.mark.parametrize("switch,values,cn", [("FUSED_PLANE_SUM", (True, False), "sweep"),
-                                              ("RHS_IN_PLACE", (True, False), "sweep"),
-                                              ("SWEEP_PASSES", (1, 2), "sweep"),
-                                              ("CN_IN_STATE", (True, False), "dense"),
-                                              ("CN_IN_STATE", (True, False), "block"),
-                                              ("ZMATMUL_PER_FLOW", (False, True), "dense"),
-                                              ("INV_ON_THE_FLY", (False, True), "dense"),
-                                              ("FIELD_ARENA", (False, True), "sweep")])
-def test_kernel_layout_switches_keep_the_flow(monkeypatch, switch, values, cn):
-    """The GPU kernel-layout switches compute the same flow: U_b's float64 plane sums of u*
-    taken inside the predictor or in a pass of their own (FUSED_PLANE_SUM), the new RHS
-    returned or written over the previous (RHS_IN_PLACE), the compiled Thomas sweeps as one
-    kernel or two (SWEEP_PASSES; compiled only), the dense CN GEMMs writing u* into the state
-    or into buffers of their own (CN_IN_STATE), the z-GEMMs of a batch one flow at a time
-    (ZMATMUL_PER_FLOW), the eig Poisson's inverse eigenvalues made on the fly (INV_ON_THE_FLY;
-    eager only, the compiled runs take the sweep Poisson), the fields as views of one
-    allocation (FIELD_ARENA). Bitwise in eager code, to round-off through the
-    compiled passes (the CN after the predictor, as on CUDA; the Poisson sweep)."""
-    cfg = small(nz=24 if cn == "block" else 16, dt=0.0085, cn_solve=cn)    # block: nz needs a divisor >= b
+@pytest.mark.parametrize("cn,poisson", [("sweep", "eig"), ("dense", "auto")])
+def test_big_flow_layout_keeps_the_flow(cn, poisson):
+    """The big-flow layout (the new RHS written over the previous, the eig Poisson's inverse
+    eigenvalues made on the fly, the fields as views of one allocation, slabs of one flow)
+    computes the same flow as the small-flow one: bitwise in eager code, to round-off through
+    the compiled passes (sweep CN + eig Poisson: the float32 CUDA path of the paper grid)."""
+    cfg = small(nz=16, dt=0.0085, cn_solve=cn, poisson=poisson)
     for comp in (False, True):
         out = []
-        for on in values:
-            monkeypatch.setattr(S, switch, on)
-            f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=4)
+        for big in (False, True):
+            f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=4, big=big)
             f.set_wall_velocity(random_wall(cfg, batch=2))
             f.advance(3)
             out.append((f.u.clone(), f.pop_log()["dpdx"]))
-        assert not comp or f.poisson_mode == "sweep"
         for a, b in zip(*out):
             err = float((a - b).abs().max())
             assert err == 0.0 if not comp else err < 1e-12 * max(1.0, float(b.abs().max())), err
 
 
-def test_two_pass_sweep_is_the_thomas_solve():
-    """tri_forward + tri_back (SWEEP_PASSES=2's kernels) equal the one-pass sweep bitwise and
-    solve the tridiagonal system (against a dense solve), with the Poisson's scale."""
+def test_sweep_is_the_thomas_solve():
+    """tri_sweep from thomas_factors solves the tridiagonal system (against a dense solve), with
+    the Poisson's scale."""
     g = torch.Generator().manual_seed(2)
     n = 12
     lo, up = torch.rand(n, generator=g, dtype=torch.float64), torch.rand(n, generator=g, dtype=torch.float64)
@@ -634,8 +621,6 @@ def test_two_pass_sweep_is_the_thomas_solve():
     assert torch.equal(lo_.flatten(), lo)
     r = torch.randn(2, n, 3, 5, generator=g, dtype=torch.float64)
     one = S.tri_sweep(r, lo_, cp, deni, scale=0.25)
-    two = S.tri_back(S.tri_forward(r, lo_, deni), cp, scale=0.25)
-    assert torch.equal(one, two)
     ref = 0.25 * torch.linalg.solve(T, r.movedim(1, -1).unsqueeze(-1)).squeeze(-1).movedim(-1, 1)
     assert (one - ref).abs().max() < 1e-13
 
@@ -662,14 +647,13 @@ def test_time_integration_converges_at_second_order_or_better():
     assert e[0] / e[1] > 4.0 and e[1] / e[2] > 3.8, e
 
 
-def test_no_rhs_is_held_between_steps(monkeypatch):
+def test_no_rhs_is_held_between_steps():
     """The next step's first substep (rho = 0) does not read the previous RHS, so a step
-    releases them (3 fields of live memory); with RHS_IN_PLACE the buffers persist by design."""
-    for in_place in (False, True):
-        monkeypatch.setattr(S, "RHS_IN_PLACE", in_place)
-        f = random_flow(small(nz=8), batch=1, seed=1)
+    releases them (3 fields of live memory); written in place (big) the buffers persist by design."""
+    for big in (False, True):
+        f = random_flow(small(nz=8), batch=1, seed=1, big=big)
         f.advance(2)
-        assert all((r is None) != in_place for r in f._r)
+        assert all((r is None) != big for r in f._r)
 
 
 # 20 fp64 CPU steps of the demo grid from data/demo_field.h5 (default Config): the values the
@@ -820,6 +804,9 @@ def test_cans_grid_files_read_alike_and_bad_grids_refused(tmp_path):
         small(zf=(0.0, 0.5, 1.0)).check()
     with pytest.raises(S.SolverError, match="forcing"):
         small(forcing="nope").check()
+    for bad in (dict(poisson="thomas"), dict(poisson="scan"), dict(cn_solve="block"), dict(cn_solve="scan")):
+        with pytest.raises(S.SolverError, match=next(iter(bad))):
+            small(**bad).check()
 
 
 def test_cans_forcing_leaves_ub_off_and_equals_exact_with_explicit_diffusion():
