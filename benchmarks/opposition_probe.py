@@ -116,7 +116,7 @@ def main():
             if not any(alive[b] for b, m in enumerate(members) if m != "noctrl"):
                 break
         print(f"{tag}: {time.time() - t0:.1f} s", flush=True)
-        del flow
+        flow = None                                   # free the batch before the next precision
         torch.cuda.empty_cache() if a.device == "cuda" else None
 
 
