@@ -605,6 +605,9 @@ def save_bank(path, fields, cfg, attrs=None):
                 a = fields[k].detach().cpu().numpy().astype(np.float16)
                 h.create_dataset(k, data=a, compression="gzip", compression_opts=9, shuffle=True,
                                  chunks=(1, *a.shape[1:]))
+            g = S.Grid(cfg)                      # the grid as solver.save_field writes it
+            for k in ("zf", "zc", "dzf"):
+                h.create_dataset("grid/" + k, data=getattr(g, k))
             h.attrs["config"] = json.dumps(dataclasses.asdict(cfg))
             h.attrs["layout"] = "compact bank: u, v, w float16 (B0, Nz, Ny, Nx) as solver.save_field; no p"
             for k, v in (attrs or {}).items():

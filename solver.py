@@ -1373,6 +1373,7 @@ def load_field(path: str) -> dict:
             out["config"] = json.loads(h.attrs["config"])
             out["time"], out["step"] = float(h.attrs.get("time", 0.0)), int(h.attrs.get("step", 0))
             out["run"] = {k: np.asarray(v) for k, v in h["run"].items()} if "run" in h else {}
+            has_grid = "grid/zf" in h
     except (OSError, KeyError, ValueError) as e:
         raise SolverError(f"corrupt or incomplete field file {path}: {e}") from None
     shp = out["u"].shape
@@ -1380,7 +1381,11 @@ def load_field(path: str) -> dict:
         raise SolverError(f"inconsistent field shapes in {path}")
     if out["ww"] is None:
         out["ww"] = np.zeros((shp[0], shp[2], shp[3]))
-    out["grid"] = read_grid(path, shp[1], float(out["config"].get("lz", 1.0)))
+    if has_grid:
+        out["grid"] = read_grid(path, shp[1], float(out["config"].get("lz", 1.0)))
+    else:                                               # a bank written without its grid: the config's
+        g = Grid(Config(**{k: v for k, v in out["config"].items() if k in Config.__dataclass_fields__}))
+        out["grid"] = dict(zf=g.zf, dzf=g.dzf, zc=g.zc)
     return out
 
 

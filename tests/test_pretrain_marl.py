@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+import numpy as np
 import torch
 
 import policy as P
@@ -268,6 +269,16 @@ def test_compact_bank_round_trip(tmp_path):
     assert div < 1e-10, div
     with pytest.raises(pm.ConfigError, match="grid is"):
         pm.load_bank(path, S.Config.preset("demo"), torch.device("cpu"), torch.float64)
+    # the other stages read a bank as a field (solver.py/evaluate.py --init, make_paper_field.py): with its
+    # grid, also when the file carries only its config (the grid is then the config's)
+    f = S.load_field(path)
+    assert f["u"].dtype == np.float64 and f["p"].shape == f["u"].shape and not f["p"].any()
+    assert np.array_equal(f["grid"]["zf"], S.Grid(cfg).zf) and np.array_equal(f["grid"]["dzf"], S.Grid(cfg).dzf)
+    import h5py
+    with h5py.File(path, "a") as h:
+        del h["grid"]
+    g = S.load_field(path)["grid"]
+    assert np.array_equal(g["zf"], S.Grid(cfg).zf) and np.array_equal(g["zc"], S.Grid(cfg).zc)
 
 
 @pytest.mark.parametrize("argv, message", [
