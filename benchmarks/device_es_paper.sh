@@ -6,12 +6,12 @@
 # the state's and re-measures the uncontrolled reference if it differs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-RUN=${RUN:-es_paper}; KEEP=results/paper/es; GENS=${GENS:-2}
+RUN=${RUN:-es_paper}; KEEP=results/paper/es; GENS=${GENS:-2}; PRESET=${PRESET:-paper}
 POLICY=${POLICY:-policies/gru_marl_mfu.pt}; FIELD=runs/fields/paper_field.h5
 OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN" runs/fields
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 if [ ! -f "$FIELD" ]; then
-  python benchmarks/make_paper_field.py --time "${FIELD_TIME:-300}" > runs/fields/paper_field.log 2>&1 || { tail runs/fields/paper_field.log; exit 1; }
+  python benchmarks/make_paper_field.py --preset "$PRESET" --time "${FIELD_TIME:-300}" ${FIELD_ARGS:-} > runs/fields/paper_field.log 2>&1 || { tail runs/fields/paper_field.log; exit 1; }
   tail -1 runs/fields/paper_field.log
   # the spin-up's second half is the uncontrolled paper-domain validation against MKM (PNG, JSON, CSV)
   mkdir -p runs/fields/valid && cp runs/fields/paper_field.json runs/fields/valid/ \
@@ -28,7 +28,7 @@ if [ -f "runs/$RUN/es_state.pt" ]; then
 fi
 TOTAL=$(( DONE + GENS )); [ "$TOTAL" -gt "${MAX_GENS:-8}" ] && TOTAL=${MAX_GENS:-8}
 echo "generations done: $DONE; running to $TOTAL"
-timeout -s INT "${LIMIT:-540}" python refine_es.py --preset paper --init "$FIELD" --warm-start "$POLICY" \
+timeout -s INT "${LIMIT:-540}" python refine_es.py --preset "$PRESET" --init "$FIELD" --warm-start "$POLICY" \
   --run-name "$RUN" --generations "$TOTAL" $ARGS ${EXTRA:-} > "$OUT/es.log" 2>&1; rc=$?
 tr '\r' '\n' < "$OUT/es.log" | grep -v -E "it/s|s/it|act/s" | tail -25
 for f in es_state.pt es_log.jsonl es_summary.json es_curve.png policy_deployed.pt policy_mean.pt; do

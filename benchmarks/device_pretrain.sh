@@ -8,13 +8,13 @@
 # on a fresh one the run refills it (pretrain_marl.py logs that as a flush).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-RUN=${RUN:-mfu_marl}; BUDGET=${BUDGET:-470}; KEEP=results/pretrain/$RUN
+RUN=${RUN:-mfu_marl}; BUDGET=${BUDGET:-470}; KEEP=results/pretrain/$RUN; PRESET=${PRESET:-mfu}
 OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN"
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 if [ ! -f "runs/$RUN/checkpoint.pt" ] && [ -f "$KEEP/checkpoint.pt" ]; then
   cp "$KEEP/checkpoint.pt" "runs/$RUN/" && echo "fresh machine: checkpoint restored from $KEEP"
 fi
-if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset mfu"; fi
+if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset $PRESET"; fi
 [ -n "${BENCH:-}" ] && timeout 150 python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
 if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the training must have ended
   LIMIT=$(( DEADLINE - $(date +%s) )); BUDGET=$(( LIMIT - 60 )); echo "training: budget $BUDGET s, hard stop $LIMIT s"
@@ -27,10 +27,10 @@ for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt; do  
   [ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
 done
 if [ -n "${EVAL:-}" ]; then   # EVAL=T: the actor as it stands, evaluated on the mfu over T time units
-  E=eval_mfu_$RUN; T=$EVAL
-  timeout "${EVAL_LIMIT:-150}" python evaluate.py --preset mfu --init data/mfu_bank.h5 --gru-marl "runs/$RUN/policy.pt" \
+  E=eval_${PRESET}_$RUN; T=$EVAL; INIT=${EVAL_INIT:-data/mfu_bank.h5}; [ -f "$INIT" ] || INIT=runs/$RUN/bank.h5
+  timeout "${EVAL_LIMIT:-150}" python evaluate.py --preset "$PRESET" --init "$INIT" --gru-marl "runs/$RUN/policy.pt" \
     --cases noctrl,opposition,gru_marl --window-learnt "$T" --window-baseline "$T" --run-name "$E" --overwrite \
-    --no-progress > "$OUT/eval.log" 2>&1; echo "eval rc=$?"; tail -12 "$OUT/eval.log"
+    --no-progress ${EVAL_EXTRA:-} > "$OUT/eval.log" 2>&1; echo "eval rc=$?"; tail -12 "$OUT/eval.log"
   cp "runs/$E/summary.json" "$OUT/eval_summary.json" 2>/dev/null
 fi
 [ -f "$OUT/mfu_bank.h5" ] || [ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null
