@@ -2028,7 +2028,14 @@ def _run(a: RunArgs) -> int:
     bar.close()
     if flow.device.type == "cuda":
         torch.cuda.synchronize()
-    wall = time.time() - t0
+    write_outputs(a, cfg, flow, out, time.time() - t0, done, dpdx_sum, n_dpdx, dpdx_all, n_all)
+    return 0
+
+
+def write_outputs(a: RunArgs, cfg: Config, flow: Channel, out: str, wall: float, done: int,
+                  dpdx_sum, n_dpdx: int, dpdx_all, n_all: int) -> None:
+    """summary.json (dp/dx, u_tau, Re_tau over the statistics window, speed, health) and
+    profiles.npz (the time-averaged profiles) of a finished run."""
     summary = dict(preset=a.preset, grid=[cfg.nx, cfg.ny, cfg.nz], device=str(flow.device),
                    device_name=torch.cuda.get_device_name() if flow.device.type == "cuda" else "cpu",
                    dtype=a.dtype, batch=flow.B, steps=flow.nstep, sim_time=flow.t,
@@ -2051,7 +2058,6 @@ def _run(a: RunArgs) -> int:
     write_json(os.path.join(out, "summary.json"), summary)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("bulk_velocity", "max_divergence")},
                      allow_nan=False))
-    return 0
 
 
 if __name__ == "__main__":
