@@ -28,12 +28,14 @@ The algorithm as implemented:
   critic loss  masked MSE to y_t = r_t + gamma Q'(s_t+1, P(pi'(s_t+1))). Episodes end by time
            limit, not by a terminal state, so the last step bootstraps too (Pardo et al. 2018; the
            reference instead marks it done).
-  actor loss   -Q(s, P(pi(s))) + lambda_t <(Delta_t a)^2> + lambda_s <(Delta_x a)^2 + (Delta_y a)^2>
-           + lambda_0 <abar^2> + lambda_e <a^2>, the penalties of Eq. (fitness) on the raw a:
-           temporal over consecutive actions of the unrolled sequence, spatial with periodic
+  actor loss   -Q(s, P(pi(s))) + lambda_t <(Delta_t a')^2> + lambda_s <(Delta_x a')^2 + (Delta_y a')^2>
+           + lambda_0 <abar^2> + lambda_e <a'^2>, the penalties of Eq. (fitness) as the reference's
+           actor loss takes them: on the zero-mean decisions a' = a - abar, the mean term on the
+           raw a; temporal over consecutive actions of the unrolled sequence, spatial with periodic
            neighbours on the patch grid.
-  reward   r = c (1 - <dp/dx>_interval / dpdx_0) per actuation interval (the reference reads dp/dx
-           at the interval's end); --reward net_saving charges the wall power too:
+  reward   r = c (1 - <dp/dx>_interval / dpdx_0) per actuation interval (the interval mean, as the
+           reference's solver accumulates it; --reward-at end reads the last step's); --reward
+           net_saving charges the wall power too:
            r = c (1 - (P_p + W_w / H) / P_p0). dpdx_0 is measured at start-up from an uncontrolled
            run of every environment (--baseline-actuations) unless --dpdx0 is given.
   exploration  uniform random raw actions in [-1, 1] for the first --random-actuations env-
@@ -139,8 +141,9 @@ class Args:
     steps_per_actuation: typing.Optional[int] = arg(None, "solver steps per actuation [demo 10, mfu 50 "
                                                           "(the paper's dt+ ~ 5)]")
     reward: str = arg("drag", "drag: c(1 - dpdx/dpdx0); net_saving: c(1 - (P_p + W_w/H)/P_p0)")
-    reward_at: str = arg("end", "end: dp/dx (and W_w) of the interval's last step, as the reference reads them; "
-                                "mean: their mean over the interval")
+    reward_at: str = arg("mean", "mean: dp/dx (and W_w) averaged over the interval, as the reference's solver "
+                                 "accumulates them for its reward (its main.f90 adds dpdl/n_act_interval every "
+                                 "step); end: those of the interval's last step")
     reward_scale: float = arg(10.0, "c, the reward scale (reference: 10)")
     dpdx0: float = arg(0.0, "non-actuated mean dp/dx (negative); 0 = measure it at start-up (the reference "
                             "fixes -0.0038)")
@@ -502,12 +505,16 @@ class Learner:
         avg = lambda x: (x * m).sum() / n
         q = self.critic(self._rows(batch, obs, K, W), self._rows(batch, prev, K, W),
                         at.reshape(-1, *at.shape[2:]))[0].view_as(m)
-        # the penalties of Eq. (fitness) on the raw a; temporal pairs (j-1, j) need both rows in the
-        # episode, and the burn-in row K-1 enters without gradient
+        # the penalties of Eq. (fitness) as the reference's actor loss takes them (its
+        # differentiable_zero_mean): temporal, spatial and energy of the zero-mean decisions a - abar
+        # (the wall sees only those), the mean term of the raw a; temporal pairs (j-1, j) need both
+        # rows in the episode, and the burn-in row K-1 enters without gradient
         j0 = max(K, 1)
+        az = P.zero_mean(act)
         mt = (batch["steps_ok"][:, j0:W] & batch["rows_ok"][:, j0 - 1:W - 1]).to(obs.dtype)
-        terms = dict(temporal=P.temporal_penalty(act[:, j0:], act[:, j0 - 1:W - 1]).mul(mt).sum() / mt.sum().clamp(min=1),
-                     **{k: avg(v) for k, v in P.penalty_terms(at).items()})
+        zm, raw = P.penalty_terms(az[:, K:]), P.penalty_terms(at)
+        terms = dict(temporal=P.temporal_penalty(az[:, j0:], az[:, j0 - 1:W - 1]).mul(mt).sum() / mt.sum().clamp(min=1),
+                     spatial=avg(zm["spatial"]), mean=avg(raw["mean"]), energy=avg(zm["energy"]))
         q_pi = avg(q)
         loss = P.penalty(terms, a.lambda_t, a.lambda_s, a.lambda_0, a.lambda_e, start=-q_pi)
         # 0-d tensors, read once per episode: no host-device sync per gradient step

@@ -164,13 +164,16 @@ def test_penalties_match_their_definitions():
     _, batch = fake_episode(K=1, L=3)
     args = small_args(burn_in=1, seq_len=3)
     learner = pm.Learner(args, (16, 16), "cpu", torch.float32)
-    a = pm.unroll(learner.actor, batch, 4, args.reset_every).detach()
+    raw = pm.unroll(learner.actor, batch, 4, args.reset_every).detach()
+    a = raw - raw.mean((-2, -1), keepdim=True)          # the zero-mean decisions (the reference's terms)
     m = batch["steps_ok"][:, 1:].float()
     at = a[:, 1:]
     spatial = ((((at - at.roll(1, -1)) ** 2 + (at - at.roll(1, -2)) ** 2).mean((-2, -1))) * m).sum() / m.sum()
     _, info = learner.actor_loss(batch)
     assert float(info["spatial"]) == pytest.approx(float(spatial), rel=1e-5)
     assert float(info["energy"]) == pytest.approx(float(((at ** 2).mean((-2, -1)) * m).sum() / m.sum()), rel=1e-5)
+    mean = ((raw[:, 1:].mean((-2, -1)) ** 2 * m).sum() / m.sum())
+    assert float(info["mean"]) == pytest.approx(float(mean), rel=1e-5) and float(mean) > 0
     mt = (batch["steps_ok"][:, 1:4] & batch["rows_ok"][:, 0:3]).float()
     temporal = (((a[:, 1:] - a[:, :3]) ** 2).mean((-2, -1)) * mt).sum() / mt.sum()
     assert float(info["temporal"]) == pytest.approx(float(temporal), rel=1e-5)
