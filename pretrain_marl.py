@@ -64,7 +64,7 @@ Launch:
     python pretrain_marl.py --run-name mfu_marl --resume          # after an interruption
     python pretrain_marl.py --preset mfu --run-name mfu_marl --time-budget 470   # one chunk; then
     python pretrain_marl.py --run-name mfu_marl --resume --time-budget 470       # ... the next ones
-    python pretrain_marl.py --run-name mfu_marl --resume --episodes 60           # extend
+    python pretrain_marl.py --run-name mfu_marl --resume --episodes 24           # extend
     python pretrain_marl.py --preset mfu --run-name mfu_k15 --det-index 15        # another detection plane
     python pretrain_marl.py --help                                              # every flag
     BUDGET=470 bash benchmarks/device_pretrain.sh                 # a chunk on a short GPU lease
@@ -125,7 +125,7 @@ class Args:
                                      "holds --learning-starts again. A run resumed at a flush boundary without "
                                      "buffer.pt equals an uninterrupted one")
     eval_every: typing.Optional[int] = arg(None, "episodes between noise-free evaluation episodes, 0 = only at "
-                                                 "the end [demo 0, mfu 10]")
+                                                 "the end [demo 0, mfu 6]")
     # --- environments ----------------------------------------------------------------------------
     bank: str = arg("", "HDF5 of turbulent fields (solver.py's, or save_bank's compact fp16) that episodes start "
                         "from; '' = data/demo_field.h5 (demo), data/mfu_bank.h5 (mfu) if present, else a spin-up "
@@ -134,10 +134,12 @@ class Args:
                                                     "transitional), mfu 300]")
     bank_members: typing.Optional[int] = arg(None, "members kept in the fallback bank [demo 1, mfu 8]")
     envs: typing.Optional[int] = arg(None, "flows advanced together in the solver's batch [demo 2, mfu 32]")
-    episodes: typing.Optional[int] = arg(None, "training episodes [demo 2, mfu 35: 35 x 32 x 180 = 201,600 env-"
+    episodes: typing.Optional[int] = arg(None, "training episodes [demo 2, mfu 18: 18 x 32 x 350 = 201,600 env-"
                                                "actuations, the reference's ~194k of its deployed checkpoint]")
-    episode_actuations: typing.Optional[int] = arg(None, "actuations per episode [demo 6, mfu 180 = 76.5 time "
-                                                         "units; the reference ran 1,800 on one flow]")
+    episode_actuations: typing.Optional[int] = arg(None, "actuations per episode [demo 6, mfu 350 = 149 time "
+                                                         "units; the reference ran 1,800 on one flow: every "
+                                                         "episode restarts all flows from the bank, and longer "
+                                                         "ones keep the share of just-reset flows small]")
     steps_per_actuation: typing.Optional[int] = arg(None, "solver steps per actuation [demo 10, mfu 50 "
                                                           "(the paper's dt+ ~ 5)]")
     reward: str = arg("drag", "drag: c(1 - dpdx/dpdx0); net_saving: c(1 - (P_p + W_w/H)/P_p0)")
@@ -191,10 +193,10 @@ PRESET_DEFAULTS = {
                  batch_size=4, updates_per_env_actuation=0.5, learning_starts=8, random_actuations=4,
                  buffer_size=2000, spinup_time=20.0, bank_members=1, baseline_actuations=4, eval_every=0,
                  save_every=1),
-    "mfu": dict(envs=32, episodes=35, episode_actuations=180, steps_per_actuation=50, seq_len=16, burn_in=4,
+    "mfu": dict(envs=32, episodes=18, episode_actuations=350, steps_per_actuation=50, seq_len=16, burn_in=4,
                 batch_size=128, updates_per_env_actuation=0.1, learning_starts=1800, random_actuations=1800,
                 buffer_size=1688, noise_decay_actuations=270000, spinup_time=300.0, bank_members=8,
-                baseline_actuations=40, eval_every=10, save_every=1),
+                baseline_actuations=40, eval_every=6, save_every=1),
 }
 MFU_BANK = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "mfu_bank.h5")
 
