@@ -93,26 +93,32 @@ def run(a: Args) -> int:
     if not os.path.isfile(a.bank):
         raise S.SolverError(f"bank not found: {a.bank}")
     cfg = S.Config.preset(a.preset)
-    ra = S.RunArgs(preset=a.preset, init=a.bank, tile=tuple(a.tile), batch=1, seed=a.seed)
+    ra = S.RunArgs(preset=a.preset, init=a.bank, tile=tuple(a.tile), batch=1, seed=a.seed, dtype=a.dtype)
     t0 = time.time()
     flow = S.initial_flow(ra, cfg, device, dtype)        # tiled, noise, projected, U_b held
     ty, tx = a.tile
     n = max(1, round(a.every / cfg.dt))
     chunks = max(1, round(a.time / (n * cfg.dt)))
     rows = []
+    zero = lambda: torch.zeros(flow.B, dtype=torch.float64, device=flow.device)
+    dp = dict(all=zero(), win=zero(), n_all=0, n_win=0)   # dp/dx sums over all steps and the statistics window
 
     def measure():
         u, _ = flow.detection_plane()
-        log = flow.pop_log()
+        log = flow.pop_log()["dpdx"]                     # (steps, B)
         row = dict(t=round(flow.t, 6), **tile_memory(u, ty, tx))
-        if log["dpdx"].numel():
-            row["dpdx"] = float(log["dpdx"].mean())
+        if log.numel():
+            row["dpdx"] = float(log.mean())
+            dp["all"] += log.sum(0)
+            dp["n_all"] += log.shape[0]
+            if flow.stats.on:
+                dp["win"] += log.sum(0)
+                dp["n_win"] += log.shape[0]
         rows.append(row)
         return row
 
     measure()
     stats_step = chunks // 2 if a.stats_from < 0 else int(round(a.stats_from / (n * cfg.dt)))
-    dpdx_win = []                                        # chunk means of dp/dx in the statistics window
     bar = tqdm(range(chunks), desc="spin-up", unit="chunk")
     for c in bar:
         if c == stats_step:
@@ -121,8 +127,6 @@ def run(a: Args) -> int:
         if not bool(flow.healthy.all()):
             raise S.SolverError(f"the tiled flow blew up at t = {float(flow.bad_time.min()):.3f}")
         row = measure()
-        if flow.stats.on:
-            dpdx_win.append(row["dpdx"])
         bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k != "t"})
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -131,21 +135,11 @@ def run(a: Args) -> int:
     S.save_field(a.out, flow, extra=dict(made_by=" ".join(["benchmarks/make_paper_field.py"] + sys.argv[1:]),
                                          tiled_from=S.project_path(a.bank), tile=json.dumps(list(a.tile)),
                                          noise_seed=a.seed))
-    sha = refine_es.field_sha256(S.load_field(a.out))
+    # the checksum of what save_field wrote (the same arrays), without reading the file back
+    sha = refine_es.field_sha256({k: v.detach().cpu().numpy() for k, v in flow.state().items()})
     if flow.stats.n:                                     # solver.py's profiles.npz and summary.json, for compare_mkm.py
-        dpdx = float(np.mean(dpdx_win))
-        u_tau = np.sqrt(max(-dpdx * cfg.lz, 0.0))
-        pr = flow.stats.profiles()
         os.makedirs(a.stats, exist_ok=True)
-
-        def write(tmp):
-            with open(tmp, "wb") as fh:
-                np.savez(fh, zc=flow.grid.zc, zf=flow.grid.zf, nu=cfg.nu, u_tau=np.array([u_tau]), **pr)
-        S.atomic_write(os.path.join(a.stats, "profiles.npz"), write)
-        S.write_json(os.path.join(a.stats, "summary.json"), S.strict_json(dict(
-            preset=a.preset, grid=[cfg.nx, cfg.ny, cfg.nz], dtype=a.dtype, batch=1, steps=flow.nstep, sim_time=flow.t,
-            dpdx_mean=[dpdx], u_tau=[float(u_tau)], re_tau=[float(u_tau / cfg.nu)], stats_samples=flow.stats.n,
-            stats_time=len(dpdx_win) * n * cfg.dt, run=f"{S.project_path(a.out)} spin-up (tiled {ty}x{tx})")))
+        S.write_outputs(ra, cfg, flow, a.stats, wall, 0, dp["win"], dp["n_win"], dp["all"], dp["n_all"])
     stem = os.path.splitext(a.out)[0]
     S.write_text(stem + ".jsonl", "".join(json.dumps(S.strict_json(r), allow_nan=False) + "\n" for r in rows))
     late = rows[len(rows) // 2:]
