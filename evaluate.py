@@ -67,7 +67,6 @@ actuation (health, progress).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -456,14 +455,6 @@ LABELS = {"noctrl": "non-actuated", "opposition": "opposition", "gru_marl": "GRU
 DEFAULT_POLICIES = {"gru_marl": "policies/gru_marl_mfu.pt", "es": "policies/gru_marl_es_paper.pt"}
 
 
-def _sha256(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def select_cases(cfg: Config) -> list[Case]:
     """The cases in batch order; policies are loaded here, so a bad checkpoint fails before any DNS."""
     extras = {}
@@ -507,7 +498,7 @@ def select_cases(cfg: Config) -> list[Case]:
             net, _ = P.load_policy(path, pickle_hint=None)
         except P.CheckpointError as e:
             raise EvalError(f"case {name}: {S.one_line(e)}") from None
-        out.append(Case(name, LABELS.get(name, name), "policy", cfg.window_learnt, path, _sha256(path), net))
+        out.append(Case(name, LABELS.get(name, name), "policy", cfg.window_learnt, path, S.file_sha256(path), net))
     return out
 
 

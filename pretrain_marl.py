@@ -624,12 +624,6 @@ def save_bank(path, fields, cfg, attrs=None):
     S.atomic_write(path, write)
 
 
-def file_sha256(path):
-    import hashlib
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
-
-
 def load_bank(path, cfg, device, dtype):
     """Bank members {u, v, w, p} (B0, Nz, Ny, Nx) on `device`. A compact bank (no p) is projected
     on the CPU in float64 first: float16 rounding leaves a divergence of ~1e-3/dx, which the
@@ -1027,7 +1021,7 @@ def train(args, cfg, device, ckpt):
     buffer = SequenceBuffer(args.buffer_size)
     ctrl = P.GRUController(learner.actor, B, grid, reset_every=args.reset_every)
     ckpt_path, buf_path = os.path.join(run_dir, "checkpoint.pt"), os.path.join(run_dir, "buffer.pt")
-    sha = file_sha256(bpath)
+    sha = S.file_sha256(bpath)
     state = dict(episode=0, updates=0, credit=0.0, env_actuations=0, dpdx0=args.dpdx0, best_eval_dr=-math.inf,
                  bank_sha256=sha, history=[])
     if ckpt:

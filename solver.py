@@ -1288,6 +1288,16 @@ def atomic_write(path, write, fsync: bool = False):
             os.remove(tmp)
 
 
+def file_sha256(path: str) -> str:
+    """sha256 of a file's bytes, read in 1 MiB pieces (a bank, a policy checkpoint)."""
+    import hashlib
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def write_text(path, text: str):
     """A text file, written atomically (atomic_write)."""
     def write(tmp):
