@@ -265,18 +265,6 @@ def resolve_preset(a: Args, on_cuda: bool) -> tuple[str, str]:
                     "pass --preset paper on a GPU for the paper's set-up")
 
 
-def field_sha256(f: dict) -> str:
-    """Content checksum of member 0 of a field's u, v, w, p as stored: the initial state every
-    candidate starts from, recorded in es_state.pt (a regenerated field need not be bit-identical)."""
-    import hashlib
-    h = hashlib.sha256()
-    for k in ("u", "v", "w", "p"):
-        x = np.ascontiguousarray(np.asarray(f[k][0]))
-        h.update(k.encode() + str(x.dtype).encode() + str(x.shape).encode())
-        h.update(x.tobytes())
-    return h.hexdigest()
-
-
 def load_init(path: str, cfg, a: Args) -> tuple[dict, str]:
     """(member 0's u, v, w, p as tensors, the field's content checksum)."""
     if not os.path.isfile(path):
@@ -285,7 +273,7 @@ def load_init(path: str, cfg, a: Args) -> tuple[dict, str]:
     shp = (cfg.nz, cfg.ny, cfg.nx)
     if f["u"].shape[1:] != shp:
         raise ESError(f"{path} holds a {f['u'].shape[1:]} field, the grid is {shp}")
-    return {k: torch.as_tensor(np.asarray(f[k][0])) for k in ("u", "v", "w", "p")}, field_sha256(f)
+    return {k: torch.as_tensor(np.asarray(f[k][0])) for k in ("u", "v", "w", "p")}, S.field_sha256(f)
 
 
 PICKLE_HINT = "if you trust its source, pass --allow-pickle"

@@ -1298,6 +1298,18 @@ def file_sha256(path: str) -> str:
     return h.hexdigest()
 
 
+def field_sha256(f: dict) -> str:
+    """Content checksum of member 0 of a field's u, v, w, p as stored: the initial state every
+    candidate starts from, recorded in es_state.pt (a regenerated field need not be bit-identical)."""
+    import hashlib
+    h = hashlib.sha256()
+    for k in ("u", "v", "w", "p"):
+        x = np.ascontiguousarray(np.asarray(f[k][0]))
+        h.update(k.encode() + str(x.dtype).encode() + str(x.shape).encode())
+        h.update(x.tobytes())
+    return h.hexdigest()
+
+
 def write_text(path, text: str):
     """A text file, written atomically (atomic_write)."""
     def write(tmp):

@@ -10,7 +10,7 @@ that, from u' at the detection plane (z+ ~ 14):
              (the only modes a 4 x 4 tiling has energy in): 1 for the tiled field
 every --every time units, written to runs/fields/paper_field.jsonl. The field after --time is
 runs/fields/paper_field.h5 (solver.py's format); its content checksum (sha256 of u, v, w, p of
-member 0, as refine_es.py computes it) goes to runs/fields/paper_field.json. The spin-up's second half
+member 0, solver.field_sha256, which refine_es.py records) goes to runs/fields/paper_field.json. The spin-up's second half
 (--stats-from) also gives the uncontrolled statistics, runs/fields/paper_stats/ (solver.py's profiles.npz
 and summary.json), which benchmarks/compare_mkm.py compares with Moser-Kim-Mansour.
 
@@ -31,7 +31,6 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import refine_es  # noqa: E402
 import solver as S  # noqa: E402
 
 num = S.number
@@ -136,7 +135,7 @@ def run(a: Args) -> int:
                                          tiled_from=S.project_path(a.bank), tile=json.dumps(list(a.tile)),
                                          noise_seed=a.seed))
     # the checksum of what save_field wrote (the same arrays), without reading the file back
-    sha = refine_es.field_sha256({k: v.detach().cpu().numpy() for k, v in flow.state().items()})
+    sha = S.field_sha256({k: v.detach().cpu().numpy() for k, v in flow.state().items()})
     if flow.stats.n:                                     # solver.py's profiles.npz and summary.json, for compare_mkm.py
         os.makedirs(a.stats, exist_ok=True)
         S.write_outputs(ra, cfg, flow, a.stats, wall, 0, dp["win"], dp["n_win"], dp["all"], dp["n_all"])

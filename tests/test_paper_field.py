@@ -9,7 +9,6 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 import make_paper_field as M  # noqa: E402
-import refine_es as R  # noqa: E402
 import solver as S  # noqa: E402
 
 
@@ -32,7 +31,7 @@ def test_spin_up_writes_the_field_its_checksum_and_statistics(tmp_path):
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.load(open(tmp_path / "fields" / "f.json"))
-    assert s["sha256"] == R.field_sha256(S.load_field(str(out)))   # what refine_es.py records
+    assert s["sha256"] == S.field_sha256(S.load_field(str(out)))   # what refine_es.py records
     assert len(s["memory"]) == 3 and all(row["tile_share"] == 1.0 for row in s["memory"])
     st = json.load(open(tmp_path / "st" / "summary.json"))
     assert st["stats_samples"] > 0 and st["u_tau"][0] > 0

@@ -285,7 +285,7 @@ def test_resume_on_a_regenerated_field_re_measures_the_reference(tiny_field):
     run(es_cmd(d, "regen", gens=1), d)
     path = d / "runs" / "regen" / "es_state.pt"
     st1 = torch.load(path, weights_only=True)
-    assert len(st1["fields"]) == 1 and st1["fields"][0]["sha256"] == R.field_sha256(S.load_field(str(d / "tiny.h5")))
+    assert len(st1["fields"]) == 1 and st1["fields"][0]["sha256"] == S.field_sha256(S.load_field(str(d / "tiny.h5")))
     r = run(es_cmd(d, "regen", "--resume", gens=2), d)                       # same field: same reference
     assert "differs" not in r.stdout
     st2 = torch.load(path, weights_only=True)
