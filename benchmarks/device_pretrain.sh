@@ -23,6 +23,8 @@ fi
 timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} \
   > "$OUT/train.log" 2>&1; rc=$?
 tr '\r' '\n' < "$OUT/train.log" | grep -v -E "^(marl|spin-up):" | tail -30
+# a bank spun up by the run (no data/mfu_bank.h5) comes back first: a resume needs the same one
+[ -f "$OUT/mfu_bank.h5" ] || [ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null
 for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt; do   # 8 files come back at most
   [ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
 done
@@ -33,7 +35,6 @@ if [ -n "${EVAL:-}" ]; then   # EVAL=T: the actor as it stands, evaluated on the
     --no-progress ${EVAL_EXTRA:-} > "$OUT/eval.log" 2>&1; echo "eval rc=$?"; tail -12 "$OUT/eval.log"
   cp "runs/$E/summary.json" "$OUT/eval_summary.json" 2>/dev/null
 fi
-[ -f "$OUT/mfu_bank.h5" ] || [ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null
 python - "$OUT/log.jsonl" <<'PY' 2>/dev/null
 import json, sys
 for l in open(sys.argv[1]):
