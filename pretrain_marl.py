@@ -413,6 +413,10 @@ class SequenceBuffer:
     def __init__(self, capacity):
         self.capacity, self.ptr, self.size, self.data = capacity, 0, 0, None
 
+    def clear(self):
+        """Empty, as a new buffer (the schedule's flush)."""
+        self.ptr, self.size, self.data = 0, 0, None
+
     def push(self, win):
         n = len(win["t0"])
         if self.data is None:
@@ -1000,8 +1004,84 @@ def train_entry(args, ep, state, m, noise, buffer, wall) -> dict:
                 ms_per_update=1e3 * m["t_upd"] / max(1, m["n_updates"]))
 
 
-def train(args, cfg, device, ckpt):
+def save_actor(path, learner, args, cfg, state, dr, ns, final):
+    """The actor in policy.py's format, with what it was trained on and how it measured."""
+    P.save_policy(path, learner.actor, dict(
+        command=" ".join(sys.argv), git_commit=S.git_commit(), stage="marl-pretrain", run=args.run_name,
+        preset=args.preset, episodes=state["episode"], grid=[cfg.ny, cfg.nx], patches=[cfg.ny // 4, cfg.nx // 4],
+        measured_dr=dr, measured_net_saving=ns, measured_on="one noise-free training-length episode",
+        final=final, dpdx0=state["dpdx0"], env_actuations=state["env_actuations"], updates=state["updates"],
+        reset_every=args.reset_every, steps_per_actuation=args.steps_per_actuation, bank_sha256=state["bank_sha256"]))
+
+
+def log_entry(state, log_path, entry):
+    """One line of the history: in the checkpoint's state and appended to log.jsonl."""
+    state["history"].append(entry)
+    with open(log_path, "a") as f:
+        f.write(json.dumps(entry) + "\n")
+
+
+def evaluate_actor(flow, ctrl, bank, rng, args, state, log_path) -> dict:
+    """One noise-free training-length episode of all the envs, logged as an eval line."""
+    t0 = time.perf_counter()
+    m = run_episode(flow, ctrl, bank, rng, args, state["dpdx0"])
+    entry = dict(kind="eval", episode=state["episode"], env_actuations=state["env_actuations"], dr=m["dr"],
+                 net_saving=m["net_saving"], **{"return": m["ret"]}, unstable=m["unstable"],
+                 wall_s=time.perf_counter() - t0)
+    log_entry(state, log_path, entry)
+    return entry
+
+
+def exploration_noise(args, state) -> float:
+    """The Gaussian exploration sigma: noise_start -> noise_end, exponential in env-actuations."""
+    prog = min(1.0, state["env_actuations"] / max(1, args.noise_decay_actuations))
+    return args.noise_start * (args.noise_end / args.noise_start) ** prog if args.noise_start > 0 else 0.0
+
+
+def train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run_dir) -> bool:
+    """The training loop of this invocation: episodes until the schedule or --time-budget ends
+    (at an episode boundary); True when stopped by the budget."""
     from tqdm import tqdm
+    E, log_path, ckpt_path = args.episode_actuations, os.path.join(run_dir, "log.jsonl"), \
+        os.path.join(run_dir, "checkpoint.pt")
+    bar = tqdm(total=args.episodes * E, initial=state["episode"] * E, unit="act", desc="marl")
+    est, stopped, done_here = None, False, 0
+    while state["episode"] < args.episodes:
+        ep = state["episode"]
+        eval_due = bool(args.eval_every) and (ep + 1) % args.eval_every == 0
+        if args.time_budget and done_here:   # every invocation trains at least one episode
+            need = est * (1.15 + eval_due) + 15   # the episode, an evaluation, the checkpoint and buffer writes
+            if time.perf_counter() - T_START + need > args.time_budget:
+                stopped = True
+                break
+        if flush_due(args, ep) and ep > 0:
+            buffer.clear()
+            log_entry(state, log_path, dict(kind="flush", episode=ep, reason="schedule",
+                                            env_actuations=state["env_actuations"]))
+        noise = exploration_noise(args, state)
+        t0 = time.perf_counter()
+        m = run_episode(flow, ctrl, bank, rng, args, state["dpdx0"], noise, learner, buffer, state, bar)
+        wall = time.perf_counter() - t0
+        est, done_here = wall, done_here + 1
+        state["episode"] = ep + 1
+        entry = train_entry(args, ep, state, m, noise, buffer, wall)
+        log_entry(state, log_path, entry)
+        bar.set_postfix(ep=ep + 1, dr=f"{m['dr']:.3f}", noise=f"{noise:.3f}",
+                        sps=f"{entry['env_steps_per_s']:.0f}", upd=state["updates"])
+        if eval_due:
+            ev = evaluate_actor(flow, ctrl, bank, rng, args, state, log_path)
+            if ev["dr"] > state["best_eval_dr"]:
+                state["best_eval_dr"] = ev["dr"]
+                save_actor(os.path.join(run_dir, "policy_best.pt"), learner, args, cfg, state, ev["dr"],
+                           ev["net_saving"], False)
+        if (ep + 1) % args.save_every == 0 and ep + 1 < args.episodes:
+            save_checkpoint(ckpt_path, args, state, learner, rng)
+            plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
+    bar.close()
+    return stopped
+
+
+def train(args, cfg, device, ckpt):
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
@@ -1010,7 +1090,7 @@ def train(args, cfg, device, ckpt):
     torch.manual_seed(args.seed)
     random.seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    grid, E, B = (cfg.ny, cfg.nx), args.episode_actuations, args.envs
+    grid, B = (cfg.ny, cfg.nx), args.envs
     print(f"run {run_dir}: preset {args.preset}, grid {cfg.nx}x{cfg.ny}x{cfg.nz}, {cfg.ny // 4}x{cfg.nx // 4} "
           f"patches, {B} envs, device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
 
@@ -1028,87 +1108,29 @@ def train(args, cfg, device, ckpt):
         state = restore(args, ckpt, learner, buffer, rng, sha, bpath, buf_path, device)
     elif state["dpdx0"] == 0:
         state["dpdx0"] = measure_dpdx0(flow, bank, rng, args)
-    dpdx0 = state["dpdx0"]
     log_path = os.path.join(run_dir, "log.jsonl")
     with open(log_path, "w") as f:   # the log is the checkpoint's history: a killed run's tail goes
         f.writelines(json.dumps(h) + "\n" for h in state["history"])
-
     print(experience_line(args, cfg))
 
-    def log(entry):
-        state["history"].append(entry)
-        with open(log_path, "a") as f:
-            f.write(json.dumps(entry) + "\n")
-
-    def evaluate(episode):
-        t0 = time.perf_counter()
-        m = run_episode(flow, ctrl, bank, rng, args, dpdx0)
-        entry = dict(kind="eval", episode=episode, env_actuations=state["env_actuations"], dr=m["dr"],
-                     net_saving=m["net_saving"], **{"return": m["ret"]}, unstable=m["unstable"],
-                     wall_s=time.perf_counter() - t0)
-        log(entry)
-        return entry
-
-    def save_policy(path, dr, ns, final):
-        P.save_policy(path, learner.actor, dict(
-            command=" ".join(sys.argv), git_commit=S.git_commit(), stage="marl-pretrain", run=args.run_name,
-            preset=args.preset, episodes=state["episode"], grid=[cfg.ny, cfg.nx], patches=[cfg.ny // 4, cfg.nx // 4],
-            measured_dr=dr, measured_net_saving=ns, measured_on="one noise-free training-length episode",
-            final=final, dpdx0=dpdx0, env_actuations=state["env_actuations"], updates=state["updates"],
-            reset_every=args.reset_every, steps_per_actuation=args.steps_per_actuation, bank_sha256=sha))
-
-    def end_of_invocation():
-        save_checkpoint(ckpt_path, args, state, learner, rng)
-        if args.save_buffer:
-            save_buffer(buf_path, buffer, buffer_stamp(args, state))
-        plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
-
-    bar = tqdm(total=args.episodes * E, initial=state["episode"] * E, unit="act", desc="marl")
-    t_start, est, stopped, done_here = time.perf_counter(), None, False, 0
+    t_start = time.perf_counter()
     setup_s = t_start - T_START
-    while state["episode"] < args.episodes:
-        ep = state["episode"]
-        eval_due = bool(args.eval_every) and (ep + 1) % args.eval_every == 0
-        if args.time_budget and done_here:   # every invocation trains at least one episode
-            need = est * (1.15 + eval_due) + 15   # the episode, an evaluation, the checkpoint and buffer writes
-            if time.perf_counter() - T_START + need > args.time_budget:
-                stopped = True
-                break
-        if flush_due(args, ep) and ep > 0:
-            buffer = SequenceBuffer(args.buffer_size)
-            log(dict(kind="flush", episode=ep, reason="schedule", env_actuations=state["env_actuations"]))
-        prog = min(1.0, state["env_actuations"] / max(1, args.noise_decay_actuations))
-        noise = args.noise_start * (args.noise_end / args.noise_start) ** prog if args.noise_start > 0 else 0.0
-        t0 = time.perf_counter()
-        m = run_episode(flow, ctrl, bank, rng, args, dpdx0, noise, learner, buffer, state, bar)
-        wall = time.perf_counter() - t0
-        est, done_here = wall, done_here + 1
-        state["episode"] = ep + 1
-        entry = train_entry(args, ep, state, m, noise, buffer, wall)
-        log(entry)
-        bar.set_postfix(ep=ep + 1, dr=f"{m['dr']:.3f}", noise=f"{noise:.3f}",
-                        sps=f"{entry['env_steps_per_s']:.0f}", upd=state["updates"])
-        if eval_due:
-            ev = evaluate(ep + 1)
-            if ev["dr"] > state["best_eval_dr"]:
-                state["best_eval_dr"] = ev["dr"]
-                save_policy(os.path.join(run_dir, "policy_best.pt"), ev["dr"], ev["net_saving"], False)
-        if (ep + 1) % args.save_every == 0 and ep + 1 < args.episodes:
-            save_checkpoint(ckpt_path, args, state, learner, rng)
-            plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
-    bar.close()
+    stopped = train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run_dir)
     train_wall = time.perf_counter() - t_start
 
     # --- the end of this invocation: a final noise-free evaluation once all episodes are done ---
-    end_of_invocation()   # before the final evaluation, whose draws a resumed run must not see
+    save_checkpoint(ckpt_path, args, state, learner, rng)   # before the final evaluation, whose draws
+    if args.save_buffer:                                     # a resumed run must not see
+        save_buffer(buf_path, buffer, buffer_stamp(args, state))
+    plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
     ev = None
     if not stopped:
-        ev = evaluate(state["episode"])
+        ev = evaluate_actor(flow, ctrl, bank, rng, args, state, log_path)
         plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
-    save_policy(os.path.join(run_dir, "policy.pt"), ev["dr"] if ev else None, ev["net_saving"] if ev else None,
-                not stopped)
-    summary = write_summary(args, cfg, device, state, ev, stopped, dpdx0, bpath, sha, train_wall, setup_s,
-                            compile_s, run_dir)
+    save_actor(os.path.join(run_dir, "policy.pt"), learner, args, cfg, state, ev["dr"] if ev else None,
+               ev["net_saving"] if ev else None, not stopped)
+    summary = write_summary(args, cfg, device, state, ev, stopped, state["dpdx0"], bpath, sha, train_wall,
+                            setup_s, compile_s, run_dir)
     speed = (f"{summary['env_steps_per_s']:.0f} env-steps/s = {summary['actuations_per_s']:.1f} env-actuations/s "
              f"overall ({summary['env_only_steps_per_s']:.0f} env-steps/s in the solver + policy alone), "
              f"{summary['ms_per_update']:.1f} ms per update")
@@ -1120,6 +1142,7 @@ def train(args, cfg, device, ckpt):
         print(f"done: eval DR {ev['dr']:.4f}, net saving {ev['net_saving']:.4f}; {speed}; policy in "
               f"{run_dir}/policy.pt")
     return 0
+
 
 def main(argv=None):
     global T_START
