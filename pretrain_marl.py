@@ -598,8 +598,10 @@ def spin_up_bank(flow, args, path):
     n = int(round(args.spinup_time / cfg.dt))
     print(f"no bank: spinning up {flow.B} flow(s) from the laminar trip for {args.spinup_time:g} time units "
           f"({n} steps); {min(args.bank_members, flow.B)} kept as {path}")
+    cfl_max, cfg.cfl_max = cfg.cfl_max, max(cfg.cfl_max, S.TRIP_CFL_MAX)   # the transition's overshoot
     for done in tqdm(range(0, n, 500), desc="spin-up", unit="x500 steps"):
         flow.advance(min(500, n - done))
+    cfg.cfl_max = cfl_max
     flow.record = True
     if not bool(flow.healthy.all()):
         raise ConfigError("the bank spin-up became unstable (NaN or CFL); try a longer or finer grid")

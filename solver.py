@@ -126,6 +126,7 @@ class Config:
                                 # 'auto' = the fastest measured: band for compiled CPU runs, sweep for
                                 # compiled float32 CUDA runs, else dense (choose_z_solves)
     cfl_max: float = 1.5        # a flow whose convective CFL exceeds this is flagged unhealthy
+                                # (TRIP_CFL_MAX for a spin-up from the laminar trip)
     compile: bool | None = None  # torch.compile the stencils (None: on CUDA only)
     cuda_graph: bool | None = None  # capture one time step as a CUDA graph (None: on CUDA only)
     flow_chunk: int = 0         # flows per pass of the step's kernels: the batch is stepped in slabs of
@@ -800,6 +801,10 @@ def max_speed(u, v, w, c: Stencil):
 # A flow of at least this many grid points fills an H100 on its own (the paper grid, 6.6 M; the
 # mfu is 0.4 M): such flows take the big-flow layout of the step (Channel, big_flow)
 BIG_FLOW_POINTS = 2 ** 22
+# The transition from the laminar trip overshoots: on the mfu (seed 0, 8 flows, fp32) the CFL climbs
+# to 1.5-1.76 around t = 5-6 (Re_tau ~ 200-280) and falls below 1 by t = 9, every flow finite. A
+# spin-up from the trip is checked against this instead of cfg.cfl_max; NaN is caught either way.
+TRIP_CFL_MAX = 2.0
 
 
 def big_flow(cfg: Config, device) -> bool:
@@ -1868,6 +1873,9 @@ class RunArgs:
     grid: str = option("", "explicit wall-normal grid instead of the gr stretching: CaNS's grid.bin or grid.out, a "
                        "field .h5 of this solver, a .npy or a text file of the nz+1 faces; an --init or --resume "
                        "field run on an explicit grid keeps it unless --grid, --nz or --gr is given")
+    cfl_max: float = option(-1.0, "stop a run whose convective CFL dt*max(|u|/dx+|v|/dy+|w|/dz) exceeds this; "
+                            f"-1 = {TRIP_CFL_MAX:g} from the laminar trip (its transition passes ~1.8 briefly), "
+                            "else 1.5", type=num(float, lo=0, above=True, keep=-1.0))
     forcing: str = option("exact", "bulk forcing: exact (U_b held at 1 to round-off) or cans (CaNS's f = 1 - <u*>, "
                           "U_b ~1e-10 off)", choices=("exact", "cans"))
     explicit_z: bool = option(False, "treat wall-normal diffusion explicitly (default: Crank-Nicolson)")
@@ -1967,6 +1975,8 @@ def _run(a: RunArgs) -> int:
         over["grid_file"] = a.grid
     if a.compile:
         over["compile"] = True
+    if a.cfl_max != -1 or not a.init:
+        over["cfl_max"] = a.cfl_max if a.cfl_max != -1 else TRIP_CFL_MAX
     cfg = grid_config(a.preset, nz=a.nz, det_index=a.det_index, implicit_z=not a.explicit_z, poisson=a.poisson,
                       flow_chunk=a.flow_chunk, forcing=a.forcing, **over)
     if a.tile != (1, 1) and not a.init:

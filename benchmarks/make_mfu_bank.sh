@@ -2,22 +2,26 @@
 # The shipped mfu bank data/mfu_bank.h5: 8 independent flows spun up for 300 time units from the
 # laminar trip (seed 0) on the 64 x 64 x 100 minimal flow unit, kept as float16 u, v, w.
 #   bash benchmarks/make_mfu_bank.sh        # ~2-3 min on one H100; OUT=DIR also copies the bank there
+#   TIME=200 SOLVER_EXTRA="--device cpu --compile --threads 2" RESUME=1 bash benchmarks/make_mfu_bank.sh   # CPU
+# (the spin-up is resumable: save every 25 t.u.; RESUME=1 continues runs/mfu_bank8)
 set -euo pipefail
 export PYTHONUNBUFFERED=1
-python solver.py --preset mfu --batch 8 --time 300 --save-every 300 --seed 0 --run-name mfu_bank8 --overwrite \
-  2>&1 | tr '\r' '\n' | grep -v -E "it/s|s/it" | tail -8
-python - <<'PY'
-import json, torch, solver as S, pretrain_marl as pm
+T=${TIME:-300}
+CMD="python solver.py --preset mfu --batch 8 --time $T --save-every 25 --seed 0 ${SOLVER_EXTRA:-}"
+if [ -n "${RESUME:-}" ] && [ -f runs/mfu_bank8/field.h5 ]; then GO="--resume"; else GO="--overwrite"; fi
+$CMD --run-name mfu_bank8 $GO 2>&1 | tr '\r' '\n' | grep -v -E "it/s|s/it|step/s" | tail -8
+MADE_BY="$CMD" python - <<'PY'
+import json, os, torch, solver as S, pretrain_marl as pm
 f = S.load_field("runs/mfu_bank8/field.h5")
 pm.save_bank("data/mfu_bank.h5", {k: torch.as_tensor(f[k]) for k in "uvw"}, S.Config.preset("mfu"),
-             dict(time=f["time"], seed=0, made_by="python solver.py --preset mfu --batch 8 --time 300 --seed 0"))
+             dict(time=f["time"], seed=0, made_by=os.environ["MADE_BY"]))
 s = json.load(open("runs/mfu_bank8/summary.json"))
 print("bank data/mfu_bank.h5 written; Re_tau of the members over the second half:", s.get("re_tau"))
 print(json.dumps({k: s[k] for k in ("sim_time", "ms_per_step", "re_tau", "u_tau", "dpdx_mean", "device_name")
                   if k in s}))
 PY
 ls -l data/mfu_bank.h5
-# the bank run's second half (8 flows x 150 t.u.) is also an mfu validation against MKM: PNG, JSON, CSV
+# the bank run's second half (8 flows x TIME/2 t.u.) is also an mfu validation against MKM: PNG, JSON, CSV
 mkdir -p runs/mfu_bank8/valid && python benchmarks/compare_mkm.py runs/mfu_bank8 --out runs/mfu_bank8/valid/mfu_bank \
   && cp runs/mfu_bank8/summary.json runs/mfu_bank8/valid/mfu_bank_summary.json || echo "MKM comparison failed"
 if [ -n "${OUT:-}" ]; then   # files over 16 MiB do not come back from a lent machine: halves then

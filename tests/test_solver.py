@@ -848,3 +848,24 @@ def test_restart_carries_its_explicit_grid(tmp_path):
     assert fld2["step"] == 4 and np.array_equal(fld2["grid"]["dzf"], fld["grid"]["dzf"])
     with pytest.raises(S.SolverError, match="another wall-normal grid"):
         S.main(args + ["--resume", "--time", "0.05", "--gr", "1.5"])
+
+
+def test_cfl_max_flag_stops_a_run_at_its_threshold(tmp_path):
+    """--cfl-max: a field with CFL ~1.7 (a uniform spanwise drift on the laminar flow) stops at
+    step 1 under the default for an --init run (1.5) and runs under --cfl-max 2; from the laminar
+    trip the default threshold is TRIP_CFL_MAX (the transition's overshoot)."""
+    cfg = S.Config.preset("demo")
+    f = S.Channel(cfg, batch=1, dtype=torch.float32)
+    f.init_laminar()
+    speed = float(S.max_speed(f.u, f.v, f.w, f.c)[0])
+    f.v += (1.7 / cfg.dt - speed) * f.grid.dy            # dt*(|u|/dx + |v|/dy) = 1.7
+    S.save_field(str(tmp_path / "fast.h5"), f)
+    run = lambda *extra, name: subprocess.run(
+        [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu", "--time",
+         str(3 * cfg.dt), "--save-every", "1", "--init", str(tmp_path / "fast.h5"), "--runs-dir", str(tmp_path),
+         "--run-name", name, *extra], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    r = run(name="a")
+    assert r.returncode == 2 and "CFL > 1.5" in r.stderr, r.stderr
+    r = run("--cfl-max", "2", name="b")
+    assert r.returncode == 0, r.stderr
+    assert S.TRIP_CFL_MAX > 1.8 and S.Config().cfl_max == 1.5
