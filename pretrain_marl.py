@@ -1040,6 +1040,14 @@ def exploration_noise(args, state) -> float:
     return args.noise_start * (args.noise_end / args.noise_start) ** prog if args.noise_start > 0 else 0.0
 
 
+def keep_best(ev, learner, args, cfg, state, run_dir, final=False):
+    """policy_best.pt: the actor of the best noise-free evaluation so far."""
+    if ev["dr"] > state["best_eval_dr"]:
+        state["best_eval_dr"] = ev["dr"]
+        save_actor(os.path.join(run_dir, "policy_best.pt"), learner, args, cfg, state, ev["dr"], ev["net_saving"],
+                   final)
+
+
 def train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run_dir) -> bool:
     """The training loop of this invocation: episodes until the schedule or --time-budget ends
     (at an episode boundary); True when stopped by the budget."""
@@ -1050,9 +1058,10 @@ def train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run
     est, stopped, done_here = None, False, 0
     while state["episode"] < args.episodes:
         ep = state["episode"]
-        eval_due = bool(args.eval_every) and (ep + 1) % args.eval_every == 0
+        last = ep + 1 == args.episodes       # the final evaluation (train) stands for this one's
+        eval_due = bool(args.eval_every) and (ep + 1) % args.eval_every == 0 and not last
         if args.time_budget and done_here:   # every invocation trains at least one episode
-            need = est * (1.15 + eval_due) + 15   # the episode, an evaluation, the checkpoint and buffer writes
+            need = est * (1.15 + (eval_due or last)) + 15   # the episode, an evaluation, the writes
             if time.perf_counter() - T_START + need > args.time_budget:
                 stopped = True
                 break
@@ -1071,11 +1080,8 @@ def train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run
         bar.set_postfix(ep=ep + 1, dr=f"{m['dr']:.3f}", noise=f"{noise:.3f}",
                         sps=f"{entry['env_steps_per_s']:.0f}", upd=state["updates"])
         if eval_due:
-            ev = evaluate_actor(flow, ctrl, bank, rng, args, state, log_path)
-            if ev["dr"] > state["best_eval_dr"]:
-                state["best_eval_dr"] = ev["dr"]
-                save_actor(os.path.join(run_dir, "policy_best.pt"), learner, args, cfg, state, ev["dr"],
-                           ev["net_saving"], False)
+            keep_best(evaluate_actor(flow, ctrl, bank, rng, args, state, log_path), learner, args, cfg, state,
+                      run_dir)
         if (ep + 1) % args.save_every == 0 and ep + 1 < args.episodes:
             save_checkpoint(ckpt_path, args, state, learner, rng)
             plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
@@ -1128,6 +1134,7 @@ def train(args, cfg, device, ckpt):
     ev = None
     if not stopped:
         ev = evaluate_actor(flow, ctrl, bank, rng, args, state, log_path)
+        keep_best(ev, learner, args, cfg, state, run_dir, final=True)
         plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
     save_actor(os.path.join(run_dir, "policy.pt"), learner, args, cfg, state, ev["dr"] if ev else None,
                ev["net_saving"] if ev else None, not stopped)

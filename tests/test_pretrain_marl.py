@@ -232,7 +232,7 @@ def test_flush_schedule_makes_a_fresh_machine_resume_exact(tmp_path):
     a = run(tmp_path, "--run-name", "a", *flush)
     assert a.returncode == 0, a.stderr[-2000:]
     la = log_entries(tmp_path / "a" / "log.jsonl")
-    assert [e["kind"] for e in la] == ["train", "train", "eval", "flush", "train", "train", "eval", "eval"]
+    assert [e["kind"] for e in la] == ["train", "train", "eval", "flush", "train", "train", "eval"]  # the final eval stands for the 4th
     after = next(e for e in la if e["kind"] == "train" and e["episode"] == 3)
     assert after["buffer"] < la[1]["buffer"] + 2   # emptied, then one episode's windows
     b = run(tmp_path, "--run-name", "b", "--time-budget", "0.001", *flush)
