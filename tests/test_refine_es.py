@@ -306,12 +306,13 @@ def test_resume_on_a_regenerated_field_re_measures_the_reference(tiny_field):
 
 def test_ctrl_c_is_one_line_and_status_130(tiny_field):
     d = tiny_field
-    p = subprocess.Popen(es_cmd(d, "ctrlc", "--steps-per-actuation", "40", gens=3), cwd=d, env=ENV,
+    # more generations than it can finish before the signal: the first one logged, it is mid-run
+    p = subprocess.Popen(es_cmd(d, "ctrlc", "--steps-per-actuation", "40", gens=500), cwd=d, env=ENV,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
-    while not (d / "runs" / "ctrlc").is_dir() and time.time() - t0 < 120:
+    while not (d / "runs" / "ctrlc" / "es_log.jsonl").is_file() and time.time() - t0 < 120:
         time.sleep(0.1)
-    time.sleep(1.0)
+    time.sleep(0.5)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, err[-2000:]
