@@ -34,6 +34,7 @@ table is also printed to stdout as Markdown; all files written atomically, temp 
     tables/tab_quadrant      quadrant contributions Q1..Q4 and <u'w'>+ at z_d
     tables/tab_policy        correlation of w_w with u' and w', and how much of each map w' alone explains
     tables/tab_unreg         regularised vs unregularised search (only when both runs exist)
+    tables/vs_paper          every number of the paper's tables (and ES curve) beside ours, with the difference
 
 INPUT SCHEMA (binding; written by evaluate.py, and by refine_es.py for the ES log)
 
@@ -1097,7 +1098,7 @@ def tab_decomp(cases, cfg, w: Writer):
         zc, U, uw = c.data["grid/zc"], c.data["profiles/U"], c.data["profiles/uw"]
         ut = c.u_tau if scaling == "own" else ut0
         v, b, l = layer_fractions(zc, uw, c.nu / ut)
-        rd = renard_deck(zc, U, uw, c.nu)
+        rd = renard_deck(zc, U, uw, c.nu)   # (decomp_values: the same numbers, own scaling)
         rows.append([_label_cell(c), c_num(v, ".3f"), c_num(b, ".3f"), c_num(l, ".3f"), c_num(rd["turb_fraction"], ".3f")])
         u_b = float(c.a("re_b")) * c.nu if np.isfinite(c.a("re_b")) else rd["u_b"]
         fk = fik(zc, uw, c.nu, u_b)
@@ -1137,6 +1138,92 @@ def tab_decomp(cases, cfg, w: Writer):
           r"half height) and turbulent part; the FIK and Renard--Deck reconstructions over $C_f$; and the "
           r"drag reduction the FIK integral implies against the non-actuated $u_\tau$, beside the "
           r"pressure-gradient value.").write(w)
+
+
+# The paper's numbers (evaluation domain 256 x 256 x 100; tab:dr, tab:decomp, tab:quadrant, the ES
+# curve of fig:escurve and the text, the regularised column of tab:unreg, the mfu pretraining).
+PAPER = {
+    "tab:dr": dict(quantities=("dr", "u_tau", "re_tau_eff"),
+                   noctrl=(0.0, 0.0640, 183.8), opposition=(0.225, 0.0564, 161.7),
+                   gru_marl=(0.190, 0.0576, 165.3), es=(0.257, 0.0552, 158.3)),
+    "tab:decomp": dict(quantities=("viscous", "buffer", "log_plus", "rd_turb_fraction"),
+                       noctrl=(0.002, 0.259, 0.720, 0.411), opposition=(0.011, 0.249, 0.720, 0.348),
+                       gru_marl=(0.006, 0.250, 0.725, 0.339), es=(0.017, 0.254, 0.708, 0.353)),
+    "tab:quadrant": dict(quantities=("q1", "q2", "q3", "q4", "uw_plus"),
+                         noctrl=(0.055, -0.323, 0.042, -0.336, -0.562),
+                         opposition=(0.028, -0.153, 0.020, -0.218, -0.322),
+                         gru_marl=(0.027, -0.202, 0.027, -0.222, -0.371),
+                         es=(0.026, -0.101, 0.021, -0.175, -0.229)),
+    "energy": dict(quantities=("wall_power", "pumping_power"), es=(6.9e-6, 3.0e-3)),
+    "escurve": dict(mean_dr_gen1=0.032, mean_dr_gen6=0.217, mean_penalty_gen1=0.116, mean_penalty_last=0.076,
+                    deployed_dr=0.257, deployed_dr_search_window=0.258),
+    "pretrain": dict(mfu_dr_deployed=0.268, mfu_dr_last50_mean=0.243),
+}
+
+
+def decomp_values(c):
+    """(viscous, buffer, log+, RD turbulent fraction) of tab:decomp in the case's own wall units."""
+    zc, U, uw = c.data["grid/zc"], c.data["profiles/U"], c.data["profiles/uw"]
+    return (*layer_fractions(zc, uw, c.nu / c.u_tau), renard_deck(zc, U, uw, c.nu)["turb_fraction"])
+
+
+def tab_vs_paper(cases, es, cfg, w: Writer):
+    """vs_paper: every number of the paper's tables (and of its ES curve) beside ours, one row each,
+    with the difference; DR with our block standard error. Rows whose inputs are absent are left out."""
+    rows = []
+    fmt = {"dr": (c_pct, 1), "u_tau": (c_num, ".4f"), "re_tau_eff": (c_num, ".1f"),
+           "wall_power": (c_sci, 1), "pumping_power": (c_sci, 2)}
+
+    def row(table, case, q, paper, ours, se=float("nan")):
+        f, arg = fmt.get(q, (c_num, "+.3f" if table == "tab:quadrant" else ".3f"))
+        pct = f is c_pct
+        signed = arg if f is not c_num or arg.startswith("+") else "+" + arg
+        rows.append([cell(table), case, cell(q), f(paper, arg), f(ours, arg),
+                     c_pct(se, 2) if pct else cell("", "", ""),
+                     (c_pct(ours - paper, 1) if pct else f(ours - paper, signed)) if np.isfinite(ours) else
+                     cell("–", "--", "")])
+
+    for c in cases.values():
+        own = {"tab:dr": lambda c: (float(c.a("dr")) if c.name != cfg.baseline_case else 0.0, c.u_tau,
+                                    float(c.a("re_tau_eff", c.u_tau / c.nu))),
+               "tab:decomp": lambda c: decomp_values(c) if _profile_ok(c) else None,
+               "tab:quadrant": lambda c: (lambda q: (*q, float(q.sum())))(np.asarray(c.data["pdf/quadrant"], float))
+               if c.has("pdf/quadrant") else None,
+               "energy": lambda c: (float(c.a("wall_power")), float(c.a("pumping_power")))}
+        for table, get in own.items():
+            ref = PAPER[table].get(c.name)
+            vals = get(c) if ref is not None else None
+            if vals is None:
+                continue
+            for q, p, o in zip(PAPER[table]["quantities"], ref, vals):
+                if q == "dr" and c.name == cfg.baseline_case:
+                    continue   # 0 by definition
+                row(table, _label_cell(c), q, p, float(o), float(c.a("dr_se")) if q == "dr" else float("nan"))
+    log, summary = es
+    gd = _es_generations(log, summary)
+    if gd is not None:
+        gens, _, mdr, mpen = gd[:4]
+        at = lambda arr, g: float(arr[list(gens).index(g)]) if g in list(gens) else float("nan")  # noqa: E731
+        P = PAPER["escurve"]
+        rows.append([cell("escurve"), cell("ES population", "ES population", "es_population"), cell("mean DR, generation 1"),
+                     c_pct(P["mean_dr_gen1"], 1), c_pct(at(mdr, 1), 1), cell(""), c_pct(at(mdr, 1) - P["mean_dr_gen1"], 1)])
+        rows.append([cell("escurve"), cell("ES population", "ES population", "es_population"), cell("mean DR, generation 6"),
+                     c_pct(P["mean_dr_gen6"], 1), c_pct(at(mdr, 6), 1), cell(""), c_pct(at(mdr, 6) - P["mean_dr_gen6"], 1)])
+        rows.append([cell("escurve"), cell("ES population", "ES population", "es_population"), cell("mean penalty, generation 1"),
+                     c_num(P["mean_penalty_gen1"], ".3f"), c_num(at(mpen, 1), ".3f"), cell(""),
+                     c_num(at(mpen, 1) - P["mean_penalty_gen1"], "+.3f")])
+        rows.append([cell("escurve"), cell("ES population", "ES population", "es_population"), cell(f"mean penalty, generation {int(gens[-1])}"),
+                     c_num(P["mean_penalty_last"], ".3f"), c_num(float(mpen[-1]), ".3f"), cell(""),
+                     c_num(float(mpen[-1]) - P["mean_penalty_last"], "+.3f")])
+    if not rows:
+        return "no case or ES run the paper reports"
+    Table("vs_paper", "tab:vs-paper",
+          "Every number of the paper's tables beside ours: tab:dr, tab:decomp, tab:quadrant, the ES "
+          "controller's wall and pumping power, and the population means of the ES curve; DR with its block "
+          "standard error. The paper's values are for the 256 x 256 x 100 evaluation domain.",
+          ["table", "case", "quantity", "paper", "ours", "ours s.e.", "ours - paper"],
+          ["table", "case", "quantity", "paper", "ours", "s.e.", "ours $-$ paper"],
+          ["table", "case", "quantity", "paper", "ours", "ours_se", "difference"], rows).write(w)
 
 
 def tab_quadrant(cases, cfg, w: Writer):
@@ -1297,7 +1384,8 @@ def main(argv=None) -> int:
             ("table tab_decomp", lambda: tab_decomp(cases, cfg, w)),
             ("table tab_quadrant", lambda: tab_quadrant(cases, cfg, w)),
             ("table tab_policy", lambda: tab_policy(cases, cfg, w)),
-            ("table tab_unreg", lambda: tab_unreg(cases, es, cfg, w))]
+            ("table tab_unreg", lambda: tab_unreg(cases, es, cfg, w)),
+            ("table vs_paper", lambda: tab_vs_paper(cases, es, cfg, w))]
     for what, job in jobs:
         try:
             why = job()

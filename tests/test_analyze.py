@@ -24,7 +24,7 @@ NU = 1.0 / RE_B
 FIGURES = ["escurve", "fik", "stresses_uu", "stresses_uw", "aniso", "policymap", "structure",
            "quadrant", "spectra_uu", "spectra_ww", "spectra_2d", "smooth_actions"]
 TABLES = ["tab_dr", "tab_dr_extended", "tab_decomp", "tab_fik_check", "tab_quadrant", "tab_policy",
-          "tab_unreg"]
+          "tab_unreg", "vs_paper"]
 
 
 def grid(nz=64):
@@ -252,6 +252,28 @@ def test_full_folder_numbers(full):
     q = {r["case"]: r for r in read_csv(folder / "tables" / "tab_quadrant.csv")}
     s = sum(float(q["noctrl"][k]) for k in ("q1", "q2", "q3", "q4"))
     assert float(q["noctrl"]["uw_plus"]) == pytest.approx(s, abs=2e-3)
+
+
+def test_vs_paper_sets_every_paper_number_beside_ours(full):
+    """vs_paper.csv: the paper's values as analyze.PAPER holds them, ours equal to the other tables'."""
+    folder, _ = full
+    rows = read_csv(folder / "tables" / "vs_paper.csv")
+    got = {(r["table"], r["case"], r["quantity"]): r for r in rows}
+    dr = {r["case"]: r for r in read_csv(folder / "tables" / "tab_dr.csv")}
+    dec = {r["case"]: r for r in read_csv(folder / "tables" / "tab_decomp.csv")}
+    quad = {r["case"]: r for r in read_csv(folder / "tables" / "tab_quadrant.csv")}
+    for case in ("noctrl", "opposition", "gru_marl", "es"):
+        for table, mine in (("tab:dr", dr), ("tab:decomp", dec), ("tab:quadrant", quad)):
+            for q, p in zip(an.PAPER[table]["quantities"], an.PAPER[table][case]):
+                if table == "tab:dr" and q == "dr" and case == "noctrl":
+                    assert (table, case, q) not in got
+                    continue
+                r = got[(table, case, q)]
+                assert float(r["paper"]) == pytest.approx(p)
+                assert float(r["ours"]) == pytest.approx(float(mine[case][q]), abs=1e-3)
+                assert float(r["difference"]) == pytest.approx(float(r["ours"]) - p, abs=1e-3)
+    assert float(got[("tab:dr", "es", "dr")]["ours_se"]) > 0
+    assert ("escurve", "es_population", "mean DR, generation 1") in got
 
 
 def test_missing_case_and_unknown_case(tmp_path):
