@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# The shipped mfu bank data/mfu_bank.h5: 8 independent flows spun up for 300 time units from the
+# The shipped mfu bank data/mfu_bank.h5: 8 independent flows spun up for 200 time units from the
 # laminar trip (seed 0) on the 64 x 64 x 100 minimal flow unit, kept as float16 u, v, w.
-#   bash benchmarks/make_mfu_bank.sh        # ~2-3 min on one H100; OUT=DIR also copies the bank there
-#   TIME=200 SOLVER_EXTRA="--device cpu --compile --threads 2" RESUME=1 bash benchmarks/make_mfu_bank.sh   # CPU
+#   bash benchmarks/make_mfu_bank.sh        # ~1.5-2 min on one H100; OUT=DIR also copies the bank there
+#   SOLVER_EXTRA="--device cpu --compile --threads 2" RESUME=1 bash benchmarks/make_mfu_bank.sh   # CPU
 # (the spin-up is resumable: save every 25 t.u.; RESUME=1 continues runs/mfu_bank8)
 set -euo pipefail
 export PYTHONUNBUFFERED=1
-T=${TIME:-300}
+T=${TIME:-200}
 CMD="python solver.py --preset mfu --batch 8 --time $T --save-every 25 --seed 0 ${SOLVER_EXTRA:-}"
 if [ -n "${RESUME:-}" ] && [ -f runs/mfu_bank8/field.h5 ]; then GO="--resume"; else GO="--overwrite"; fi
 $CMD --run-name mfu_bank8 $GO 2>&1 | tr '\r' '\n' | grep -v -E "it/s|s/it|step/s" | tail -8
