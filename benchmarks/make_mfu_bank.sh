@@ -13,9 +13,14 @@ $CMD --run-name mfu_bank8 $GO 2>&1 | tr '\r' '\n' | grep -v -E "it/s|s/it|step/s
 MADE_BY="$CMD" python - <<'PY'
 import json, os, torch, solver as S, pretrain_marl as pm
 f = S.load_field("runs/mfu_bank8/field.h5")
-pm.save_bank("data/mfu_bank.h5", {k: torch.as_tensor(f[k]) for k in "uvw"}, S.Config.preset("mfu"),
-             dict(time=f["time"], seed=0, made_by=os.environ["MADE_BY"]))
 s = json.load(open("runs/mfu_bank8/summary.json"))
+# a minimal flow unit can relaminarise (Re_tau -> ~105 here): only the members that stayed turbulent
+# over the second half (Re_tau > 150) go into the bank
+keep = [i for i, r in enumerate(s["re_tau"]) if r > 150]
+print(f"members kept (turbulent over the second half): {keep}; dropped: "
+      f"{[i for i in range(len(s['re_tau'])) if i not in keep]}")
+pm.save_bank("data/mfu_bank.h5", {k: torch.as_tensor(f[k])[keep] for k in "uvw"}, S.Config.preset("mfu"),
+             dict(time=f["time"], seed=0, members_of_the_run=keep, made_by=os.environ["MADE_BY"]))
 print("bank data/mfu_bank.h5 written; Re_tau of the members over the second half:", s.get("re_tau"))
 print(json.dumps({k: s[k] for k in ("sim_time", "ms_per_step", "re_tau", "u_tau", "dpdx_mean", "device_name")
                   if k in s}))
