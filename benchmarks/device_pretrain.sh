@@ -15,7 +15,7 @@ if [ ! -f "runs/$RUN/checkpoint.pt" ] && [ -f "$KEEP/checkpoint.pt" ]; then
   cp "$KEEP/checkpoint.pt" "runs/$RUN/" && echo "fresh machine: checkpoint restored from $KEEP"
 fi
 if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset $PRESET"; fi
-[ -n "${BENCH:-}" ] && timeout 150 python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
+[ -n "${BENCH:-}" ] && timeout "${BENCH_LIMIT:-150}" python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
 if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the training must have ended
   LIMIT=$(( DEADLINE - $(date +%s) )); BUDGET=$(( LIMIT - 60 )); echo "training: budget $BUDGET s, hard stop $LIMIT s"
 fi
