@@ -50,7 +50,7 @@ The algorithm as implemented:
            --buffer-flush-every N makes that part of the schedule (chunks at multiples of N then
            equal the uninterrupted run).
   episodes all flows start together from a bank of turbulent fields: --bank, else the shipped
-           compact bank of the preset (data/demo_field.h5, data/mfu_bank.h5: 8 independent mfu
+           compact bank of the preset (data/demo_field.h5, data/mfu_bank.h5: 7 independent mfu
            flows, float16 u, v, w, projected on load), else a spin-up of the run's own B flows from
            the laminar trip, whose first --bank-members are kept as runs/NAME/bank.h5. Members are
            drawn cyclically in random order, each rolled by a random whole number of cells in x and
@@ -611,7 +611,7 @@ def spin_up_bank(flow, args, path):
 
 def save_bank(path, fields, cfg, attrs=None):
     """A compact bank: u, v, w (B0, Nz, Ny, Nx) as float16, gzip with byte shuffle (0.79 of the raw
-    float16 bytes on the turbulent demo field: ~15.5 MB for 8 mfu members), no pressure; load_bank projects it back to a divergence-free float64 state."""
+    float16 bytes on the turbulent demo field: 11.4 MB for the 7 members of data/mfu_bank.h5), no pressure; load_bank projects it back to a divergence-free float64 state."""
     import h5py
 
     def write(tmp):
