@@ -1746,7 +1746,8 @@ def report_errors(run, *errors, interrupted: str | None = None) -> int:
     except KeyboardInterrupt:
         if interrupted is None:
             raise
-        print(interrupted, file=sys.stderr)
+        from tqdm import tqdm
+        tqdm.write(interrupted, file=sys.stderr)   # on a line of its own, not after a progress bar's
         return 130
 
 

@@ -307,8 +307,11 @@ def test_resume_on_a_regenerated_field_re_measures_the_reference(tiny_field):
 def test_ctrl_c_is_one_line_and_status_130(tiny_field):
     d = tiny_field
     # more generations than it can finish before the signal: the first one logged, it is mid-run
+    # (SIGINT restored to its default in the child: a test run started in the background inherits it
+    # ignored, and Python then never raises KeyboardInterrupt)
     p = subprocess.Popen(es_cmd(d, "ctrlc", "--steps-per-actuation", "40", gens=500), cwd=d, env=ENV,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t0 = time.time()
     while not (d / "runs" / "ctrlc" / "es_log.jsonl").is_file() and time.time() - t0 < 120:
         time.sleep(0.1)
