@@ -1096,10 +1096,9 @@ def tab_decomp(cases, cfg, w: Writer):
     rows, rows_chk = [], []
     for c in ok:
         zc, U, uw = c.data["grid/zc"], c.data["profiles/U"], c.data["profiles/uw"]
-        ut = c.u_tau if scaling == "own" else ut0
-        v, b, l = layer_fractions(zc, uw, c.nu / ut)
-        rd = renard_deck(zc, U, uw, c.nu)   # (decomp_values: the same numbers, own scaling)
-        rows.append([_label_cell(c), c_num(v, ".3f"), c_num(b, ".3f"), c_num(l, ".3f"), c_num(rd["turb_fraction"], ".3f")])
+        rows.append([_label_cell(c)] + [c_num(x, ".3f") for x in
+                                        decomp_values(c, c.u_tau if scaling == "own" else ut0)])
+        rd = renard_deck(zc, U, uw, c.nu)
         u_b = float(c.a("re_b")) * c.nu if np.isfinite(c.a("re_b")) else rd["u_b"]
         fk = fik(zc, uw, c.nu, u_b)
         cf = 2.0 * c.u_tau**2 / u_b**2
@@ -1140,8 +1139,8 @@ def tab_decomp(cases, cfg, w: Writer):
           r"pressure-gradient value.").write(w)
 
 
-# The paper's numbers (evaluation domain 256 x 256 x 100; tab:dr, tab:decomp, tab:quadrant, the ES
-# curve of fig:escurve and the text, the regularised column of tab:unreg, the mfu pretraining).
+# The paper's numbers (evaluation domain 256 x 256 x 100): tab:dr, tab:decomp, tab:quadrant, the ES
+# controller's W_w and P_p (its text), the population means of its ES curve.
 PAPER = {
     "tab:dr": dict(quantities=("dr", "u_tau", "re_tau_eff"),
                    noctrl=(0.0, 0.0640, 183.8), opposition=(0.225, 0.0564, 161.7),
@@ -1155,16 +1154,14 @@ PAPER = {
                          gru_marl=(0.027, -0.202, 0.027, -0.222, -0.371),
                          es=(0.026, -0.101, 0.021, -0.175, -0.229)),
     "energy": dict(quantities=("wall_power", "pumping_power"), es=(6.9e-6, 3.0e-3)),
-    "escurve": dict(mean_dr_gen1=0.032, mean_dr_gen6=0.217, mean_penalty_gen1=0.116, mean_penalty_last=0.076,
-                    deployed_dr=0.257, deployed_dr_search_window=0.258),
-    "pretrain": dict(mfu_dr_deployed=0.268, mfu_dr_last50_mean=0.243),
+    "escurve": dict(mean_dr_gen1=0.032, mean_dr_gen6=0.217, mean_penalty_gen1=0.116, mean_penalty_last=0.076),
 }
 
 
-def decomp_values(c):
-    """(viscous, buffer, log+, RD turbulent fraction) of tab:decomp in the case's own wall units."""
+def decomp_values(c, u_tau):
+    """(viscous, buffer, log+, RD turbulent fraction) of tab:decomp, z+ from u_tau."""
     zc, U, uw = c.data["grid/zc"], c.data["profiles/U"], c.data["profiles/uw"]
-    return (*layer_fractions(zc, uw, c.nu / c.u_tau), renard_deck(zc, U, uw, c.nu)["turb_fraction"])
+    return (*layer_fractions(zc, uw, c.nu / u_tau), renard_deck(zc, U, uw, c.nu)["turb_fraction"])
 
 
 def tab_vs_paper(cases, es, cfg, w: Writer):
@@ -1174,8 +1171,8 @@ def tab_vs_paper(cases, es, cfg, w: Writer):
     fmt = {"dr": (c_pct, 1), "u_tau": (c_num, ".4f"), "re_tau_eff": (c_num, ".1f"),
            "wall_power": (c_sci, 1), "pumping_power": (c_sci, 2)}
 
-    def row(table, case, q, paper, ours, se=float("nan")):
-        f, arg = fmt.get(q, (c_num, "+.3f" if table == "tab:quadrant" else ".3f"))
+    def row(table, case, q, paper, ours, se=float("nan"), kind=None):
+        f, arg = fmt.get(kind or q, (c_num, "+.3f" if table == "tab:quadrant" else ".3f"))
         pct = f is c_pct
         signed = arg if f is not c_num or arg.startswith("+") else "+" + arg
         rows.append([cell(table), case, cell(q), f(paper, arg), f(ours, arg),
@@ -1183,14 +1180,13 @@ def tab_vs_paper(cases, es, cfg, w: Writer):
                      (c_pct(ours - paper, 1) if pct else f(ours - paper, signed)) if np.isfinite(ours) else
                      cell("–", "--", "")])
 
+    ours = {"tab:dr": lambda c: (float(c.a("dr")), c.u_tau, float(c.a("re_tau_eff", c.u_tau / c.nu))),
+            "tab:decomp": lambda c: decomp_values(c, c.u_tau) if _profile_ok(c) else None,
+            "tab:quadrant": lambda c: (lambda q: (*q, float(q.sum())))(np.asarray(c.data["pdf/quadrant"], float))
+            if c.has("pdf/quadrant") else None,
+            "energy": lambda c: (float(c.a("wall_power")), float(c.a("pumping_power")))}
     for c in cases.values():
-        own = {"tab:dr": lambda c: (float(c.a("dr")) if c.name != cfg.baseline_case else 0.0, c.u_tau,
-                                    float(c.a("re_tau_eff", c.u_tau / c.nu))),
-               "tab:decomp": lambda c: decomp_values(c) if _profile_ok(c) else None,
-               "tab:quadrant": lambda c: (lambda q: (*q, float(q.sum())))(np.asarray(c.data["pdf/quadrant"], float))
-               if c.has("pdf/quadrant") else None,
-               "energy": lambda c: (float(c.a("wall_power")), float(c.a("pumping_power")))}
-        for table, get in own.items():
+        for table, get in ours.items():
             ref = PAPER[table].get(c.name)
             vals = get(c) if ref is not None else None
             if vals is None:
@@ -1199,22 +1195,16 @@ def tab_vs_paper(cases, es, cfg, w: Writer):
                 if q == "dr" and c.name == cfg.baseline_case:
                     continue   # 0 by definition
                 row(table, _label_cell(c), q, p, float(o), float(c.a("dr_se")) if q == "dr" else float("nan"))
-    log, summary = es
-    gd = _es_generations(log, summary)
+    gd = _es_generations(*es)
     if gd is not None:
-        gens, _, mdr, mpen = gd[:4]
-        at = lambda arr, g: float(arr[list(gens).index(g)]) if g in list(gens) else float("nan")  # noqa: E731
-        P = PAPER["escurve"]
-        rows.append([cell("escurve"), cell("ES population", "ES population", "es_population"), cell("mean DR, generation 1"),
-                     c_pct(P["mean_dr_gen1"], 1), c_pct(at(mdr, 1), 1), cell(""), c_pct(at(mdr, 1) - P["mean_dr_gen1"], 1)])
-        rows.append([cell("escurve"), cell("ES population", "ES population", "es_population"), cell("mean DR, generation 6"),
-                     c_pct(P["mean_dr_gen6"], 1), c_pct(at(mdr, 6), 1), cell(""), c_pct(at(mdr, 6) - P["mean_dr_gen6"], 1)])
-        rows.append([cell("escurve"), cell("ES population", "ES population", "es_population"), cell("mean penalty, generation 1"),
-                     c_num(P["mean_penalty_gen1"], ".3f"), c_num(at(mpen, 1), ".3f"), cell(""),
-                     c_num(at(mpen, 1) - P["mean_penalty_gen1"], "+.3f")])
-        rows.append([cell("escurve"), cell("ES population", "ES population", "es_population"), cell(f"mean penalty, generation {int(gens[-1])}"),
-                     c_num(P["mean_penalty_last"], ".3f"), c_num(float(mpen[-1]), ".3f"), cell(""),
-                     c_num(float(mpen[-1]) - P["mean_penalty_last"], "+.3f")])
+        gens, _, mdr, mpen = ([int(g) for g in gd[0]], *(list(x) for x in gd[1:4]))
+        at = lambda arr, g: float(arr[gens.index(g)]) if g in gens else float("nan")  # noqa: E731
+        P, pop = PAPER["escurve"], cell("ES population", "ES population", "es_population")
+        for what, paper, v in (("mean DR, generation 1", P["mean_dr_gen1"], at(mdr, 1)),
+                               ("mean DR, generation 6", P["mean_dr_gen6"], at(mdr, 6)),
+                               ("mean penalty, generation 1", P["mean_penalty_gen1"], at(mpen, 1)),
+                               (f"mean penalty, generation {gens[-1]}", P["mean_penalty_last"], float(mpen[-1]))):
+            row("escurve", pop, what, paper, v, kind="dr" if "DR" in what else None)
     if not rows:
         return "no case or ES run the paper reports"
     Table("vs_paper", "tab:vs-paper",

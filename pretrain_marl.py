@@ -51,7 +51,7 @@ The algorithm as implemented:
            equal the uninterrupted run).
   episodes all flows start together from a bank of turbulent fields: --bank, else the shipped
            compact bank of the preset (data/demo_field.h5, data/mfu_bank.h5: 7 independent mfu
-           flows, float16 u, v, w, projected on load), else a spin-up of the run's own B flows from
+           flows, u, v, w packed to int16, projected on load), else a spin-up of the run's own B flows from
            the laminar trip, whose first --bank-members are kept as runs/NAME/bank.h5. Members are
            drawn cyclically in random order, each rolled by a random whole number of cells in x and
            y (an exact symmetry of the periodic channel; rolls that are not multiples of the 4-cell
@@ -127,7 +127,7 @@ class Args:
     eval_every: typing.Optional[int] = arg(None, "episodes between noise-free evaluation episodes, 0 = only at "
                                                  "the end [demo 0, mfu 6]")
     # --- environments ----------------------------------------------------------------------------
-    bank: str = arg("", "HDF5 of turbulent fields (solver.py's, or save_bank's compact fp16) that episodes start "
+    bank: str = arg("", "HDF5 of turbulent fields (solver.py's, or save_bank's compact int16) that episodes start "
                         "from; '' = data/demo_field.h5 (demo), data/mfu_bank.h5 (mfu) if present, else a spin-up "
                         "from the laminar trip kept as runs/NAME/bank.h5")
     spinup_time: typing.Optional[float] = arg(None, "time units of the fallback spin-up [demo 20 (still "
@@ -610,21 +610,24 @@ def spin_up_bank(flow, args, path):
 
 
 def save_bank(path, fields, cfg, attrs=None):
-    """A compact bank: u, v, w (B0, Nz, Ny, Nx) as float16, gzip with byte shuffle (0.79 of the raw
-    float16 bytes on the turbulent demo field: 11.4 MB for the 7 members of data/mfu_bank.h5), no pressure; load_bank projects it back to a divergence-free float64 state."""
+    """A compact bank: u, v, w (B0, Nz, Ny, Nx) packed by solver.pack_compact (int16, exact to
+    1.25e-4), gzip with byte shuffle, and the grid; no pressure. load_bank projects it back to a
+    divergence-free float64 state."""
     import h5py
 
     def write(tmp):
         with h5py.File(tmp, "w") as h:
             for k in "uvw":
-                a = fields[k].detach().cpu().numpy().astype(np.float16)
-                h.create_dataset(k, data=a, compression="gzip", compression_opts=9, shuffle=True,
-                                 chunks=(1, *a.shape[1:]))
+                a = S.pack_compact(fields[k].detach().cpu().numpy())
+                ds = h.create_dataset(k, data=a, compression="gzip", compression_opts=9, shuffle=True,
+                                      chunks=(1, *a.shape[1:]))
+                ds.attrs["quantum"] = S.BANK_QUANTUM
             g = S.Grid(cfg)                      # the grid as solver.save_field writes it
             for k in ("zf", "zc", "dzf"):
                 h.create_dataset("grid/" + k, data=getattr(g, k))
             h.attrs["config"] = json.dumps(dataclasses.asdict(cfg))
-            h.attrs["layout"] = "compact bank: u, v, w float16 (B0, Nz, Ny, Nx) as solver.save_field; no p"
+            h.attrs["layout"] = ("compact bank: u, v, w (B0, Nz, Ny, Nx) as int16 y-differences of "
+                                 "round(a / quantum) (solver.pack_compact); no p")
             for k, v in (attrs or {}).items():
                 h.attrs[k] = v
     S.atomic_write(path, write)
@@ -632,21 +635,17 @@ def save_bank(path, fields, cfg, attrs=None):
 
 def load_bank(path, cfg, device, dtype):
     """Bank members {u, v, w, p} (B0, Nz, Ny, Nx) on `device`. A compact bank (no p) is projected
-    on the CPU in float64 first: float16 rounding leaves a divergence of ~1e-3/dx, which the
-    projection removes; p starts at zero (the first substep's projection then carries the whole
-    pressure, as in a non-incremental step)."""
+    on the CPU in float64 first: its rounding leaves a divergence of ~1e-4/dx, which the projection
+    removes; p starts at zero (the first substep's projection then carries the whole pressure, as
+    in a non-incremental step)."""
     import h5py
     try:
         with h5py.File(path, "r") as h:
             compact = "p" not in h
-            conf = json.loads(h.attrs["config"])
-    except (OSError, KeyError, ValueError) as e:
+    except OSError as e:
         raise ConfigError(f"cannot read bank {path}: {e}") from None
-    if compact:
-        with h5py.File(path, "r") as h:
-            f = {k: np.asarray(h[k]).astype(np.float64) for k in "uvw"}
-    else:
-        f = S.load_field(path)
+    f = S.load_field(path)                   # a compact bank's p: zeros
+    conf = f["config"]
     want = (cfg.nz, cfg.ny, cfg.nx)
     if f["u"].shape[1:] != want:
         raise ConfigError(f"bank {path} holds (nz, ny, nx) = {f['u'].shape[1:]} fields; this run's grid is {want}")
@@ -656,7 +655,7 @@ def load_bank(path, cfg, device, dtype):
     if compact:
         B0 = f["u"].shape[0]
         cpu = S.Channel(dataclasses.replace(cfg, compile=False), batch=B0, device="cpu", dtype=torch.float64)
-        cpu.load_state(dict(p=np.zeros_like(f["u"]), **f))
+        cpu.load_state({k: f[k] for k in "uvwp"})
         cpu.project()
         f = {k: getattr(cpu, k) for k in "uvwp"}
     return {k: torch.as_tensor(f[k]).to(device, dtype) for k in "uvwp"}
@@ -1052,8 +1051,8 @@ def train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run
     """The training loop of this invocation: episodes until the schedule or --time-budget ends
     (at an episode boundary); True when stopped by the budget."""
     from tqdm import tqdm
-    E, log_path, ckpt_path = args.episode_actuations, os.path.join(run_dir, "log.jsonl"), \
-        os.path.join(run_dir, "checkpoint.pt")
+    E = args.episode_actuations
+    log_path, ckpt_path = os.path.join(run_dir, "log.jsonl"), os.path.join(run_dir, "checkpoint.pt")
     bar = tqdm(total=args.episodes * E, initial=state["episode"] * E, unit="act", desc="marl")
     est, stopped, done_here = None, False, 0
     while state["episode"] < args.episodes:

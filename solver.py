@@ -1383,6 +1383,30 @@ def _write_xdmf(path: str, flow: Channel):
     write_text(path + ".xmf", xml)
 
 
+# A compact bank (pretrain_marl.save_bank) keeps u, v, w as int16: round(a / BANK_QUANTUM) differenced
+# along y. Neighbours in y differ far less than the values, so gzip packs the 7-member mfu bank into
+# 6.5 MiB, against 10.9 for float16; every value is exact to BANK_QUANTUM / 2 (U_b units), and the
+# projection on load removes the rounding's divergence. No p: it starts at zero.
+BANK_QUANTUM = 2.5e-4
+
+
+def pack_compact(a) -> np.ndarray:
+    """(..., Ny, Nx) float -> int16 y-differences of round(a / BANK_QUANTUM)."""
+    q = np.rint(np.asarray(a, dtype=np.float64) / BANK_QUANTUM).astype(np.int64)
+    d = np.diff(q, axis=-2, prepend=0)
+    if np.abs(d).max(initial=0) > np.iinfo(np.int16).max:
+        raise SolverError("field too rough for a compact bank: a y-difference exceeds "
+                          f"{np.iinfo(np.int16).max * BANK_QUANTUM:.1f} U_b")
+    return d.astype(np.int16)
+
+
+def _read_velocity(ds) -> np.ndarray:
+    """A field's u, v or w dataset as written: float32/64 as is, a compact bank's int16 unpacked."""
+    if ds.dtype == np.int16:
+        return np.cumsum(ds[...].astype(np.int64), axis=-2) * float(ds.attrs["quantum"])
+    return ds[...]
+
+
 def load_field(path: str) -> dict:
     """Read an HDF5 field written by save_field: {u, v, w, p, ww, config, time, step, run, grid};
     grid: {zf, dzf, zc} of the run that wrote it (read_grid), also for files older than grid/dzf."""
@@ -1391,10 +1415,7 @@ def load_field(path: str) -> dict:
         raise SolverError(f"field file not found: {path}")
     try:
         with h5py.File(path, "r") as h:
-            # a compact bank (pretrain_marl.save_bank) holds float16 u, v, w and no p: the first
-            # step's projection removes the rounding's divergence, and p starts at zero
-            out = {k: np.asarray(h[k]).astype(np.float64) if h[k].dtype == np.float16 else np.asarray(h[k])
-                   for k in ("u", "v", "w")}
+            out = {k: _read_velocity(h[k]) for k in ("u", "v", "w")}
             out["p"] = np.asarray(h["p"]) if "p" in h else np.zeros_like(out["u"])
             out["ww"] = np.asarray(h["ww"]) if "ww" in h else None
             out["config"] = json.loads(h.attrs["config"])

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The shipped mfu bank data/mfu_bank.h5: 8 independent flows spun up for 200 time units from the
-# laminar trip (seed 0) on the 64 x 64 x 100 minimal flow unit, kept as float16 u, v, w.
+# laminar trip (seed 0) on the 64 x 64 x 100 minimal flow unit; the members that stay turbulent are
+# kept as int16-packed u, v, w (solver.pack_compact, exact to 1.25e-4).
 #   bash benchmarks/make_mfu_bank.sh        # ~1.5-2 min on one H100; OUT=DIR also copies the bank there
 #   SOLVER_EXTRA="--device cpu --compile --threads 2" RESUME=1 bash benchmarks/make_mfu_bank.sh   # CPU
 # (the spin-up is resumable: save every 25 t.u.; RESUME=1 continues runs/mfu_bank8)

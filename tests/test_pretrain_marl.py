@@ -254,7 +254,8 @@ def test_flush_schedule_makes_a_fresh_machine_resume_exact(tmp_path):
 
 
 def test_compact_bank_round_trip(tmp_path):
-    """save_bank keeps u, v, w in float16; load_bank projects them back to a divergence-free field."""
+    """save_bank packs u, v, w to int16 (solver.pack_compact); load_bank projects them back to a
+    divergence-free field."""
     import solver as S
     cfg = S.Config.preset("demo", nx=16, ny=16, nz=24, det_index=6)
     flow = S.Channel(cfg, batch=2, device="cpu", dtype=torch.float64)
