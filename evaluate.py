@@ -636,7 +636,8 @@ def case_record(c, j, x, ref, acc, cfg, scfg, g, n_settle, T_act, u_tau_ref):
     # pressure work <w_w p_wall> = -W_w plus the KE flux; W_w > 0 is work done BY the fluid
     wall_in = m["ke_flux"] - m["wall_power"]
     E_in = P.expenditure(m["pumping_power"], wall_in, H)
-    r = dict(label=c.label, status="ok", policy=S.project_path(c.path) or None, t_window=c.n_win * T_act,
+    r = dict(label=c.label, status="ok", policy=S.project_path(c.path) or None, policy_sha256=c.sha256 or None,
+             t_window=c.n_win * T_act,
              n_samples=c.n_win, dpdx_mean=dp, dpdx_se=bse["se"], dpdx_ref=dp0, dr=dr, dr_se=dr_se,
              dr_se_case_only=dr_se_case, block_time=bse["block_time"], block_samples=bse["block_samples"],
              n_blocks=bse["n_blocks"], block_plateau=bse["plateau"], tau_w=m["tau_w"], u_tau=u_tau,

@@ -17,10 +17,12 @@ and summary.json), which benchmarks/compare_mkm.py compares with Moser-Kim-Manso
 Launch (GPU; ~1.9 ms a step, 300 time units ~ 70 s on one H100):
     python benchmarks/make_paper_field.py                         # runs/fields/paper_field.h5 (+ .json, .jsonl)
     python benchmarks/make_paper_field.py --time 300 --every 5 --seed 0
+    python benchmarks/make_paper_field.py --device cpu --compile --threads 2 --time 100   # CPU, ~0.5 s a step
     python benchmarks/make_paper_field.py --preset demo --bank data/demo_field.h5 --tile 1 1 --time 2   # CPU check
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -55,6 +57,7 @@ class Args:
     device: str = S.option("auto", "cuda, cuda:N, cpu or auto", type=S.device_name)
     dtype: str = S.option("float32", "float32 or float64", choices=("float32", "float64"))
     threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
+    compile: bool = S.option(False, "torch.compile the stencils on the CPU as well (always on with CUDA)")
 
 
 def tile_memory(u: torch.Tensor, ty: int, tx: int) -> dict:
@@ -92,7 +95,10 @@ def run(a: Args) -> int:
     if not os.path.isfile(a.bank):
         raise S.SolverError(f"bank not found: {a.bank}")
     cfg = S.Config.preset(a.preset)
-    ra = S.RunArgs(preset=a.preset, init=a.bank, tile=tuple(a.tile), batch=1, seed=a.seed, dtype=a.dtype)
+    if a.compile:
+        cfg = dataclasses.replace(cfg, compile=True)
+    ra = S.RunArgs(preset=a.preset, init=a.bank, tile=tuple(a.tile), batch=1, seed=a.seed, dtype=a.dtype,
+                   compile=a.compile)
     t0 = time.time()
     flow = S.initial_flow(ra, cfg, device, dtype)        # tiled, noise, projected, U_b held
     ty, tx = a.tile

@@ -1,6 +1,7 @@
 """Tests for policy.py: architecture, observation gather, action pipeline, ES population path,
 controllers and checkpoints. CPU, a few seconds."""
 import datetime
+import os
 import itertools
 
 import numpy as np
@@ -371,3 +372,41 @@ def test_zero_mean_projection_exact_and_differentiable():
     n = 20
     blk = torch.eye(n, dtype=torch.float64) - 1.0 / n
     torch.testing.assert_close(J, torch.block_diag(blk, blk, blk), rtol=0, atol=1e-15)
+
+
+def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_path):
+    """benchmarks/ship_policy.py: the shipped file is the same network, its training metadata kept and
+    the evaluate.py numbers added; a summary whose learnt case ran another file is refused (exit 2)."""
+    import json
+    import subprocess
+    import sys
+    import solver as S
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    torch.manual_seed(0)
+    net = policy.PolicyNet()
+    src, other = tmp_path / "policy.pt", tmp_path / "other.pt"
+    policy.save_policy(src, net, {"stage": "marl-pretrain", "env_actuations": 1234, "command": "x"})
+    policy.save_policy(other, policy.PolicyNet(), {})
+
+    def summary(name, pol):
+        case = dict(status="ok", dr=0.25, dr_se=0.01, net_saving=0.24, t_window=100.0, n_blocks=8,
+                    policy=str(pol), policy_sha256=S.file_sha256(pol))
+        p = tmp_path / name
+        p.write_text(json.dumps(dict(preset="mfu", grid=[64, 64, 100], git_commit="abc", config=dict(init="b.h5"),
+                                     cases=dict(gru_marl=case, opposition=dict(status="ok", dr=0.2)))))
+        return p
+    out = tmp_path / "ship" / "gru_marl_mfu.pt"
+    cmd = [sys.executable, os.path.join(root, "benchmarks", "ship_policy.py"), "--policy", str(src), "--out", str(out)]
+    r = subprocess.run(cmd + ["--eval", f"mfu={summary('good.json', src)}"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    shipped, meta = policy.load_policy(out)
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, shipped.state_dict()[k])
+    assert meta["env_actuations"] == 1234 and meta["stage"] == "marl-pretrain"
+    assert meta["shipped_dr"]["mfu"]["dr"] == 0.25 and meta["shipped_dr"]["mfu"]["opposition_dr"] == 0.2
+    assert meta["shipped_from_sha256"] == S.file_sha256(src)
+    assert json.load(open(out.with_suffix(".json")))["shipped_dr"]["mfu"]["dr_se"] == 0.01
+    before = out.read_bytes()
+    r = subprocess.run(cmd + ["--eval", f"mfu={summary('bad.json', other)}"], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.splitlines()) == 1 and "not " in r.stderr, r.stderr
+    assert out.read_bytes() == before
