@@ -239,14 +239,15 @@ def test_warm_start_from_a_policy_file_with_metadata(tiny_field):
     assert meta["stage"] == "refine_es"
 
 
-def test_newcomer_command_runs_the_demo_and_the_fitness_rises(tmp_path):
-    """`python refine_es.py` with no arguments on a CPU: the README's main command."""
-    env = {**ENV, "CUDA_VISIBLE_DEVICES": ""}
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "refine_es.py")], cwd=tmp_path, env=env,
-                       capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "the CPU demo" in r.stdout
-    s = json.load(open(tmp_path / "runs" / "es_demo_dr_seed0" / "es_summary.json"))
+def test_newcomer_command_runs_the_demo_and_the_fitness_rises(request):
+    """`python refine_es.py` with no arguments on a CPU: the README's main command (started by
+    conftest.py when the session began, in a folder of its own)."""
+    d, proc = request.config.newcomer
+    rc = proc.wait(timeout=900)
+    out, err = (open(os.path.join(d, f)).read() for f in ("stdout", "stderr"))
+    assert rc == 0, err[-2000:]
+    assert "the CPU demo" in out
+    s = json.load(open(os.path.join(d, "runs", "es_demo_dr_seed0", "es_summary.json")))
     assert len(s["best_fitness"]) == 3 and s["best_fitness"][-1] > s["best_fitness"][0]
 
 
