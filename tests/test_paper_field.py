@@ -35,3 +35,10 @@ def test_spin_up_writes_the_field_its_checksum_and_statistics(tmp_path):
     assert len(s["memory"]) == 3 and all(row["tile_share"] == 1.0 for row in s["memory"])
     st = json.load(open(tmp_path / "st" / "summary.json"))
     assert st["stats_samples"] > 0 and st["u_tau"][0] > 0
+
+
+def test_the_tiling_counts_as_forgotten_when_its_share_reaches_its_late_level():
+    import plot_tile_memory as T
+    t = [0, 5, 10, 15, 20, 25, 30, 35]
+    share = [1.0, 0.99, 0.6, 0.12, 0.08, 0.10, 0.09, 0.07]   # late half: 0.08 0.10 0.09 0.07 -> level 0.10
+    assert T.forgotten_at(t, share) == (20.0, 0.10)
