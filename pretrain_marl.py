@@ -128,8 +128,8 @@ class Args:
                                                  "the end [demo 0, mfu 6]")
     # --- environments ----------------------------------------------------------------------------
     bank: str = arg("", "HDF5 of turbulent fields (solver.py's, or save_bank's compact int16) that episodes start "
-                        "from; '' = data/demo_field.h5 (demo), data/mfu_bank.h5 (mfu) if present, else a spin-up "
-                        "from the laminar trip kept as runs/NAME/bank.h5")
+                        "from; '' = data/demo_field.h5 (demo), data/mfu_bank.h5 (mfu) if present and --solver leaves the "
+                        "grid and physics alone, else a spin-up from the laminar trip kept as runs/NAME/bank.h5")
     spinup_time: typing.Optional[float] = arg(None, "time units of the fallback spin-up [demo 20 (still "
                                                     "transitional), mfu 300]")
     bank_members: typing.Optional[int] = arg(None, "members kept in the fallback bank [demo 1, mfu 8]")
@@ -285,14 +285,20 @@ def resolve(args, device):
     return cfg
 
 
+# --solver keys that change the flow a bank member is a state of (numerics keys such as compile do not)
+BANK_KEYS = ("lx", "ly", "lz", "nx", "ny", "nz", "gr", "zf", "grid_file", "re_b", "forcing", "implicit_z")
+
+
 def bank_path(args):
     """The bank this run starts its episodes from: --bank; else the shipped bank of the preset's own
-    grid (kept out of args so a checkpoint resumes on a machine with another checkout path); else
-    the fallback spin-up's runs/NAME/bank.h5."""
+    grid (kept out of args so a checkpoint resumes on a machine with another checkout path) unless
+    --solver changes the grid or the physics (BANK_KEYS); else the fallback spin-up's
+    runs/NAME/bank.h5."""
     if args.bank:
         return args.bank
     shipped = dict(demo=DEMO_BANK, mfu=MFU_BANK)[args.preset]
-    if not args.solver and os.path.isfile(shipped):
+    keys = {item.partition("=")[0].strip() for item in filter(None, args.solver.split(","))}
+    if not keys & set(BANK_KEYS) and os.path.isfile(shipped):
         return shipped
     return os.path.join(args.runs_dir, args.run_name, "bank.h5")
 
