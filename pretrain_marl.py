@@ -285,20 +285,20 @@ def resolve(args, device):
     return cfg
 
 
-# --solver keys that change the flow a bank member is a state of (numerics keys such as compile do not)
+# Config fields that change the flow a bank member is a state of (numerics such as compile do not)
 BANK_KEYS = ("lx", "ly", "lz", "nx", "ny", "nz", "gr", "zf", "grid_file", "re_b", "forcing", "implicit_z")
 
 
-def bank_path(args):
+def bank_path(args, cfg):
     """The bank this run starts its episodes from: --bank; else the shipped bank of the preset's own
     grid (kept out of args so a checkpoint resumes on a machine with another checkout path) unless
-    --solver changes the grid or the physics (BANK_KEYS); else the fallback spin-up's
-    runs/NAME/bank.h5."""
+    cfg differs from the preset's in the grid or the physics (BANK_KEYS); else the fallback
+    spin-up's runs/NAME/bank.h5."""
     if args.bank:
         return args.bank
     shipped = dict(demo=DEMO_BANK, mfu=MFU_BANK)[args.preset]
-    keys = {item.partition("=")[0].strip() for item in filter(None, args.solver.split(","))}
-    if not keys & set(BANK_KEYS) and os.path.isfile(shipped):
+    preset = S.grid_config(args.preset)
+    if all(getattr(cfg, k) == getattr(preset, k) for k in BANK_KEYS) and os.path.isfile(shipped):
         return shipped
     return os.path.join(args.runs_dir, args.run_name, "bank.h5")
 
@@ -927,7 +927,7 @@ def set_up_envs(args, cfg, device, dtype):
         torch.cuda.synchronize()
         compile_s = time.perf_counter() - t0
         print(f"solver compile + graph capture + first step: {compile_s:.1f} s")
-    bpath = bank_path(args)
+    bpath = bank_path(args, cfg)
     if not os.path.isfile(bpath):
         spin_up_bank(flow, args, bpath)
     bank = load_bank(bpath, cfg, device, dtype)

@@ -36,12 +36,13 @@ def main(argv=None) -> int:
     rows = s["memory"]
     t = np.array([r["t"] for r in rows])
     ty, tx = s["tile"]
-    t_f, level = forgotten_at(t, [r["tile_share"] for r in rows])
+    share = [r["tile_share"] for r in rows]
+    t_f, level = forgotten_at(t, share)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    ax.plot(t, [r["tile_share"] for r in rows], "k-o", ms=3, label="tile share of u' variance")
+    ax.plot(t, share, "k-o", ms=3, label="tile share of u' variance")
     for k, style in (("r_x", "C0--"), ("r_y", "C1--")):
         if k in rows[0]:
             ax.plot(t, [r[k] for r in rows], style, label=f"{k}: corr. of u' at one tile's shift")
@@ -54,9 +55,7 @@ def main(argv=None) -> int:
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(a.out, dpi=120)
-    late = rows[len(rows) // 2:]
-    print(json.dumps(dict(forgotten_at=t_f, late_level=level, end=float(t[-1]),
-                          late_mean={k: float(np.mean([r[k] for r in late])) for k in late[0] if k != "t"})))
+    print(json.dumps(dict(forgotten_at=t_f, late_level=level, end=float(t[-1]), late_mean=s.get("late_mean"))))
     return 0
 
 

@@ -35,7 +35,7 @@ class Args:
     case: str = S.option("gru_marl", "the case of the summaries that ran this policy", choices=("gru_marl", "es"))
 
 
-def eval_entry(path: str, case: str, policy_path: str) -> dict:
+def eval_entry(path: str, case: str, policy_path: str, policy_sha: str) -> dict:
     if not os.path.isfile(path):
         raise S.SolverError(f"--eval {path}: not found")
     try:
@@ -46,7 +46,8 @@ def eval_entry(path: str, case: str, policy_path: str) -> dict:
     if not c or c.get("status") != "ok" or c.get("dr") is None:
         raise S.SolverError(f"--eval {path}: no finished '{case}' case")
     sha, ran = c.get("policy_sha256"), os.path.basename(str(c.get("policy") or ""))
-    if sha and sha != S.file_sha256(policy_path) or not sha and ran and ran != os.path.basename(policy_path):
+    # summaries written before evaluate.py recorded the sha256 are matched by file name
+    if sha and sha != policy_sha or not sha and ran and ran != os.path.basename(policy_path):
         raise S.SolverError(f"--eval {path}: its '{case}' case ran {c.get('policy')}, not {policy_path}")
     opp = s["cases"].get("opposition", {})
     keys = ("dr", "dr_se", "net_saving", "t_window", "n_blocks", "block_time", "block_plateau", "u_tau",
@@ -65,14 +66,15 @@ def main(argv=None) -> int:
 
 def run(a: Args) -> int:
     net, meta = P.load_policy(a.policy)
+    sha = S.file_sha256(a.policy)
     shipped = {}
     for item in a.eval:
         label, sep, path = item.partition("=")
         if not sep or not label or not path:
             raise S.SolverError(f"--eval {item!r}: give LABEL=PATH")
-        shipped[label] = eval_entry(path, a.case, a.policy)
+        shipped[label] = eval_entry(path, a.case, a.policy, sha)
     meta = dict(meta, shipped_dr=shipped, shipped_from=S.project_path(a.policy),
-                shipped_from_sha256=S.file_sha256(a.policy), shipped_commit=S.git_commit())
+                shipped_from_sha256=sha, shipped_commit=S.git_commit())
     meta.pop("saved_at", None)                            # save_policy stamps the shipping time
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     P.save_policy(a.out, net, meta)

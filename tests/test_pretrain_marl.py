@@ -332,10 +332,10 @@ def test_resume_of_a_copied_run_folder_writes_there(tmp_path):
 
 def test_the_shipped_bank_is_kept_unless_the_solver_overrides_change_the_flow():
     a = pm.Args(preset="mfu", run_name="r", runs_dir="runs")
-    assert pm.bank_path(a) == pm.MFU_BANK
+    assert pm.bank_path(a, pm.solver_config(a)) == pm.MFU_BANK
     a.solver = "compile=true,cn_solve=dense"         # numerics only: the same flows
-    assert pm.bank_path(a) == pm.MFU_BANK
+    assert pm.bank_path(a, pm.solver_config(a)) == pm.MFU_BANK
     a.solver = "compile=true,nz=48"                  # another grid: a bank of its own
-    assert pm.bank_path(a) == os.path.join("runs", "r", "bank.h5")
+    assert pm.bank_path(a, pm.solver_config(a)) == os.path.join("runs", "r", "bank.h5")
     a.solver, a.bank = "re_b=3000", "mine.h5"        # --bank always wins
-    assert pm.bank_path(a) == "mine.h5"
+    assert pm.bank_path(a, pm.solver_config(a)) == "mine.h5"
