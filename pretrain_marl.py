@@ -86,6 +86,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 import policy as P
 import solver as S
@@ -186,6 +187,15 @@ class Args:
     lambda_s: float = arg(0.25, "weight of the spatial penalty <(Delta_x a)^2 + (Delta_y a)^2> (reference 0.25)")
     lambda_0: float = arg(2.0, "weight of the mean penalty <abar^2> (reference 2.0)")
     lambda_e: float = arg(0.3, "weight of the energy penalty <a^2> (reference 0.3)")
+    # --- optional warm start (an extra, not the paper's procedure) ---------------------------------
+    imitate_opposition: int = arg(0, "extra, not the paper's: before the multi-agent training, fit the actor to "
+                                     "opposition control in its own action space, a = clip(-<w'_d>_patch / s, -1, 1), "
+                                     "over this many env-actuations (half rolled in by the expert, half by the actor "
+                                     "being fitted, DAgger-style); 0 = off, the paper's random start. With "
+                                     "--episodes 0 the run ends with the imitation actor evaluated",
+                                  type=S.number(int, lo=0))
+    imitate_steps: int = arg(400, "Adam steps of each of the two imitation rounds (lr 1e-3, 16 windows of "
+                                  "--reset-every actuations a step)", type=S.number(int, lo=1))
 
 
 PRESET_DEFAULTS = {
@@ -247,13 +257,17 @@ def resolve(args, device):
         args.noise_decay_actuations = args.episodes * args.envs * args.episode_actuations
     if not args.run_name:
         args.run_name = f"{args.preset}__marl__{args.seed}__{int(time.time())}"
-    positive = ("actor_lr", "critic_lr", "tau", "grad_clip", "envs", "episodes", "episode_actuations",
+    if args.episodes == 0 and not args.imitate_opposition:
+        raise ConfigError("--episodes 0 trains nothing: it is only for an --imitate-opposition run")
+    positive = ("actor_lr", "critic_lr", "tau", "grad_clip", "envs", "episode_actuations",
                 "steps_per_actuation", "batch_size", "seq_len", "buffer_size", "reward_scale", "bank_members",
                 "baseline_actuations", "save_every", "updates_per_env_actuation")
     for k in positive:
         if not getattr(args, k) > 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be positive (got {getattr(args, k)})")
-    for k in ("burn_in", "reset_every", "learning_starts", "eval_every", "noise_start", "noise_end",
+    if args.imitate_opposition and not args.reset_every:
+        raise ConfigError("--imitate-opposition fits windows of --reset-every actuations: it needs --reset-every > 0")
+    for k in ("episodes", "burn_in", "reset_every", "learning_starts", "eval_every", "noise_start", "noise_end",
               "target_noise", "lambda_t", "lambda_s", "lambda_0", "lambda_e", "spinup_time", "noise_decay_actuations",
               "random_actuations", "time_budget", "buffer_flush_every"):
         if getattr(args, k) < 0:
@@ -791,6 +805,102 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
 
 
 # -------------------------------------------------------------------------------------------------
+# Optional warm start (not the paper's procedure): the actor fitted to opposition control
+# -------------------------------------------------------------------------------------------------
+SEGMENT_WINDOWS = 4   # an imitation roll-in restarts from the bank every 4 windows (64 actuations, 27 t.u. on mfu)
+
+
+def opposition_decisions(w_d, cfg=P.PolicyConfig()):
+    """Opposition control (Choi et al. 1994) in the actor's action space: the patch mean of
+    -w'_d over s, the wall velocity per unit action, clipped to the actor's range [-1, 1]."""
+    a = F.avg_pool2d(-P.zero_mean(w_d)[:, None], cfg.patch)[:, 0] / cfg.amplitude
+    return a.clamp(-1.0, 1.0)
+
+
+def imitation_rollin(flow, ctrl, bank, rng, args, dpdx0, n_act, expert):
+    """Windows of --reset-every actuations of all flows, each segment of SEGMENT_WINDOWS windows
+    restarted from the bank: the observations, the previous actions, the expert's decisions on
+    the same planes and the rows' health. expert: the expert's decisions act (DAgger's first
+    round); else the actor's own (noise-free) do, and the expert only labels."""
+    L, B = args.reset_every, flow.B
+    seg = SEGMENT_WINDOWS * L
+    rec = dict(obs=[], prev=[], target=[], ok=[])
+    drs = []
+    for _ in range(max(1, math.ceil(n_act / (B * seg)))):
+        reset_envs(flow, bank, rng)
+        ctrl.reset()
+        alive = torch.ones(B, dtype=torch.bool)
+        for t in range(seg):
+            u_d, w_d = flow.detection_plane()
+            target = opposition_decisions(w_d.to(ctrl.prev_action.dtype), ctrl.net.cfg)
+            rec["obs"].append(torch.stack((u_d, w_d), 1))
+            rec["prev"].append(ctrl.prev_action)
+            rec["target"].append(target)
+            rec["ok"].append(alive.to(u_d.device))
+            ww, _ = ctrl.act(u_d, w_d, override=target if expert else None)
+            flow.set_wall_velocity(ww)
+            flow.advance(args.steps_per_actuation)
+            dr, _ = interval_metrics(flow.pop_log(), dpdx0, flow.cfg.lz)
+            alive &= flow.healthy.cpu()
+            drs.append(torch.where(alive, dr.cpu().float(), torch.nan))
+            if not flow.healthy.all():   # a blown-up flow: refilled to stay finite, its rows masked
+                reset_envs(flow, bank, rng, (~flow.healthy).nonzero().flatten().tolist())
+    # (seg * segments, B, ...) -> windows (segments * SEGMENT_WINDOWS * B, L, ...), time second
+    win = {k: torch.stack(v).unflatten(0, (-1, L)).transpose(1, 2).flatten(0, 1) for k, v in rec.items()}
+    dr = torch.stack(drs)
+    return win, float(dr[torch.isfinite(dr)].mean()), int((~alive).sum())
+
+
+def fit_imitation(actor, data, args, steps):
+    """Adam on the mean square gap between the actor's decisions and the expert's over windows
+    of --reset-every actuations, the GRU started from zero as the controller's resets start it;
+    the previous action fed is the one the roll-in applied. Returns the loss of the first and
+    last steps."""
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    N, L = data["ok"].shape[:2]
+    losses = []
+    for _ in range(steps):
+        idx = torch.randint(N, (min(16, N),))
+        b = {k: v[idx.to(v.device)] for k, v in data.items()}
+        batch = dict(obs=b["obs"], prev0=b["prev"][:, 0], act=b["prev"][:, 1:], rows_ok=b["ok"],
+                     h0=b["prev"].new_zeros((len(idx), b["prev"][0, 0].numel(), actor.cfg.hidden)),
+                     t0=torch.zeros(len(idx), dtype=torch.long, device=b["ok"].device))
+        a = unroll(actor, batch, L, args.reset_every, cfg=actor.cfg)
+        m = b["ok"][..., None, None].to(a.dtype)
+        loss = (((a - b["target"]) ** 2) * m).sum() / (m.sum() * a[0, 0].numel()).clamp(min=1)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(actor.parameters(), args.grad_clip)
+        opt.step()
+        losses.append(loss.detach())
+    return float(losses[0]), float(losses[-1])
+
+
+def imitate_opposition(flow, ctrl, bank, rng, args, learner, state, log_path):
+    """The optional warm start: two rounds of DAgger (Ross et al. 2011) with opposition control
+    as the expert, the first rolled in by the expert, the second by the fitted actor, each
+    followed by --imitate-steps of regression on all the data so far; the target actor is then
+    set to the actor. Logged as 'imitation' lines, the roll-ins' DR included."""
+    data = None
+    for rnd, expert in enumerate((True, False), 1):
+        t0 = time.perf_counter()
+        new, dr, unstable = imitation_rollin(flow, ctrl, bank, rng, args, state["dpdx0"],
+                                             args.imitate_opposition // 2, expert)
+        data = new if data is None else {k: torch.cat([data[k], new[k]]) for k in data}
+        first, last = fit_imitation(learner.actor, data, args, args.imitate_steps)
+        n = int(new["ok"].numel())
+        state["imitation_actuations"] = state.get("imitation_actuations", 0) + n
+        log_entry(state, log_path, dict(kind="imitation", round=rnd, rolled_in_by="opposition" if expert else "actor",
+                                        env_actuations=state["env_actuations"], imitation_actuations=n,
+                                        rollin_dr=dr, unstable=unstable, loss_first=first, loss_last=last,
+                                        wall_s=time.perf_counter() - t0))
+        print(f"imitation round {rnd} (rolled in by {'opposition' if expert else 'the actor'}): {n:,} env-"
+              f"actuations, roll-in DR {dr:.4f}, {unstable} unstable; loss {first:.4f} -> {last:.4f}")
+    learner.actor_targ.load_state_dict(learner.actor.state_dict())
+    ctrl.reset()
+
+
+# -------------------------------------------------------------------------------------------------
 # Checkpoints: one dict, written atomically, read with weights_only=True
 # -------------------------------------------------------------------------------------------------
 def rng_state(rng):
@@ -1011,10 +1121,11 @@ def train_entry(args, ep, state, m, noise, buffer, wall) -> dict:
                 ms_per_update=1e3 * m["t_upd"] / max(1, m["n_updates"]))
 
 
-def save_actor(path, learner, args, cfg, state, dr, ns, final):
+def save_actor(path, learner, args, cfg, state, dr, ns, final, stage="marl-pretrain"):
     """The actor in policy.py's format, with what it was trained on and how it measured."""
     P.save_policy(path, learner.actor, dict(
-        command=" ".join(sys.argv), git_commit=S.git_commit(), stage="marl-pretrain", run=args.run_name,
+        command=" ".join(sys.argv), git_commit=S.git_commit(), stage=stage, run=args.run_name,
+        imitation_actuations=state.get("imitation_actuations", 0),
         preset=args.preset, episodes=state["episode"], grid=[cfg.ny, cfg.nx], patches=[cfg.ny // 4, cfg.nx // 4],
         measured_dr=dr, measured_net_saving=ns, measured_on="one noise-free training-length episode",
         final=final, dpdx0=state["dpdx0"], env_actuations=state["env_actuations"], updates=state["updates"],
@@ -1124,6 +1235,13 @@ def train(args, cfg, device, ckpt):
     log_path = os.path.join(run_dir, "log.jsonl")
     with open(log_path, "w") as f:   # the log is the checkpoint's history: a killed run's tail goes
         f.writelines(json.dumps(h) + "\n" for h in state["history"])
+    if args.imitate_opposition and not ckpt:
+        imitate_opposition(flow, ctrl, bank, rng, args, learner, state, log_path)
+        if args.episodes:   # (with --episodes 0 the final evaluation below measures it)
+            ev = evaluate_actor(flow, ctrl, bank, rng, args, state, log_path)
+            save_actor(os.path.join(run_dir, "policy_imitation.pt"), learner, args, cfg, state, ev["dr"],
+                       ev["net_saving"], True, stage="opposition-imitation")
+            print(f"imitation actor: noise-free episode DR {ev['dr']:.4f} -> {run_dir}/policy_imitation.pt")
     print(experience_line(args, cfg))
 
     t_start = time.perf_counter()
@@ -1141,8 +1259,11 @@ def train(args, cfg, device, ckpt):
         ev = evaluate_actor(flow, ctrl, bank, rng, args, state, log_path)
         keep_best(ev, learner, args, cfg, state, run_dir, final=True)
         plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
+    stage = "marl-pretrain" if args.episodes else "opposition-imitation"
+    if args.episodes and args.imitate_opposition:
+        stage += ", warm-started by opposition imitation"
     save_actor(os.path.join(run_dir, "policy.pt"), learner, args, cfg, state, ev["dr"] if ev else None,
-               ev["net_saving"] if ev else None, not stopped)
+               ev["net_saving"] if ev else None, not stopped, stage)
     summary = write_summary(args, cfg, device, state, ev, stopped, state["dpdx0"], bpath, sha, train_wall,
                             setup_s, compile_s, run_dir)
     speed = (f"{summary['env_steps_per_s']:.0f} env-steps/s = {summary['actuations_per_s']:.1f} env-actuations/s "

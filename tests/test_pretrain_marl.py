@@ -295,6 +295,8 @@ def test_compact_bank_round_trip(tmp_path):
     (["--preset", "demo", "--det-index", "48"], "--det-index 48 does not fit nz = 48"),
     (["--preset", "demo", "--det-index", "5", "--solver", "nx=16,ny=16,nz=24,det_index=6"], "disagree"),
     (["--preset", "demo", "--solver", "nx=16,ny=16,nz=8"], "--det-index 10 (the demo preset's) does not fit nz = 8"),
+    (["--episodes", "0"], "only for an --imitate-opposition run"),
+    (["--imitate-opposition", "8", "--reset-every", "0"], "needs --reset-every > 0"),
 ])
 def test_bad_arguments_fail_with_one_line(tmp_path, capsys, argv, message):
     code = pm.main(["--runs-dir", str(tmp_path), "--device", "cpu", *argv])
@@ -339,3 +341,38 @@ def test_the_shipped_bank_is_kept_unless_the_solver_overrides_change_the_flow():
     assert pm.bank_path(a, pm.solver_config(a)) == os.path.join("runs", "r", "bank.h5")
     a.solver, a.bank = "re_b=3000", "mine.h5"        # --bank always wins
     assert pm.bank_path(a, pm.solver_config(a)) == "mine.h5"
+
+
+def test_opposition_decisions_are_the_patch_mean_of_minus_w_over_s():
+    """The expert of the imitation warm start: a = clip(-<w' - mean w'>_patch / s, -1, 1)."""
+    cfg = P.PolicyConfig()
+    w = 0.02 * torch.randn(2, 16, 16, dtype=torch.float64) + 0.3   # a plane mean, removed first
+    w[0, :4, :4] = 0.3 - 1.0                                         # one patch saturated
+    a = pm.opposition_decisions(w, cfg)
+    wz = w - w.mean((-2, -1), keepdim=True)
+    ref = -wz.reshape(2, 4, 4, 4, 4).mean((2, 4)) / cfg.amplitude
+    assert a.shape == (2, 4, 4) and torch.allclose(a, ref.clamp(-1, 1))
+    assert a[0, 0, 0] == 1.0 and a.abs().max() <= 1
+
+
+def test_imitation_fits_the_actor_to_opposition_control(tmp_path):
+    """--imitate-opposition with --episodes 0: two DAgger rounds logged, the regression loss
+    falling in each, the actor saved as the run's policy, labelled as the imitation; a resume
+    with more episodes goes on into the multi-agent training without imitating again."""
+    extra = ("--run-name", "im", "--episodes", "0", "--imitate-opposition", "16", "--imitate-steps", "25",
+             "--reset-every", "2", "--episode-actuations", "4")
+    r = run(tmp_path, *extra)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    log = log_entries(tmp_path / "im" / "log.jsonl")
+    im = [e for e in log if e["kind"] == "imitation"]
+    assert [e["round"] for e in im] == [1, 2] and [e["rolled_in_by"] for e in im] == ["opposition", "actor"]
+    # one segment of 4 windows x 2 actuations x 2 envs per round (the minimum)
+    assert all(e["imitation_actuations"] == 16 for e in im)
+    assert all(e["loss_last"] < e["loss_first"] for e in im), im
+    assert [e["kind"] for e in log] == ["imitation", "imitation", "eval"]
+    _, meta = P.load_policy(tmp_path / "im" / "policy.pt")
+    assert meta["stage"] == "opposition-imitation" and meta["imitation_actuations"] == 32 and meta["episodes"] == 0
+    r = resume(tmp_path, "im", "--episodes", "1")
+    assert r.returncode == 0 and "imitation round" not in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    _, meta = P.load_policy(tmp_path / "im" / "policy.pt")
+    assert meta["stage"] == "marl-pretrain, warm-started by opposition imitation" and meta["episodes"] == 1
