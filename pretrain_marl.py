@@ -194,8 +194,10 @@ class Args:
                                      "being fitted, DAgger-style); 0 = off, the paper's random start. With "
                                      "--episodes 0 the run ends with the imitation actor evaluated",
                                   type=S.number(int, lo=0))
-    imitate_steps: int = arg(400, "Adam steps of each of the two imitation rounds (lr 1e-3, 16 windows of "
-                                  "--reset-every actuations a step)", type=S.number(int, lo=1))
+    imitate_steps: int = arg(400, "Adam steps of each of the two imitation rounds (lr 1e-3)",
+                             type=S.number(int, lo=1))
+    imitate_batch: int = arg(1024, "patch sequences of --reset-every actuations per imitation step (from up to 16 "
+                                   "windows, random patches of each)", type=S.number(int, lo=1))
 
 
 PRESET_DEFAULTS = {
@@ -817,7 +819,7 @@ def opposition_decisions(w_d, cfg=P.PolicyConfig()):
     return a.clamp(-1.0, 1.0)
 
 
-def imitation_rollin(flow, ctrl, bank, rng, args, dpdx0, n_act, expert):
+def imitation_rollin(flow, ctrl, bank, rng, args, dpdx0, n_act, expert, bar=None):
     """Windows of --reset-every actuations of all flows, each segment of SEGMENT_WINDOWS windows
     restarted from the bank: the observations, the previous actions, the expert's decisions on
     the same planes and the rows' health. expert: the expert's decisions act (DAgger's first
@@ -845,34 +847,46 @@ def imitation_rollin(flow, ctrl, bank, rng, args, dpdx0, n_act, expert):
             drs.append(torch.where(alive, dr.cpu().float(), torch.nan))
             if not flow.healthy.all():   # a blown-up flow: refilled to stay finite, its rows masked
                 reset_envs(flow, bank, rng, (~flow.healthy).nonzero().flatten().tolist())
+            if bar is not None:
+                bar.update(B)
     # (seg * segments, B, ...) -> windows (segments * SEGMENT_WINDOWS * B, L, ...), time second
     win = {k: torch.stack(v).unflatten(0, (-1, L)).transpose(1, 2).flatten(0, 1) for k, v in rec.items()}
     dr = torch.stack(drs)
     return win, float(dr[torch.isfinite(dr)].mean()), int((~alive).sum())
 
 
-def fit_imitation(actor, data, args, steps):
-    """Adam on the mean square gap between the actor's decisions and the expert's over windows
-    of --reset-every actuations, the GRU started from zero as the controller's resets start it;
-    the previous action fed is the one the roll-in applied. Returns the loss of the first and
-    last steps."""
+def fit_imitation(actor, data, args, steps, bar=None):
+    """Adam on the mean square gap between the actor's decisions and the expert's: each step
+    --imitate-batch patch sequences, up to 16 windows of --reset-every actuations and a random
+    set of patches in each, the GRU started from zero as the controller's resets start it; the
+    previous action fed is the one the roll-in applied. Returns the loss of the first and last
+    steps."""
     opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
-    N, L = data["ok"].shape[:2]
+    cfg, (N, L), n_patch = actor.cfg, data["ok"].shape[:2], data["target"][0, 0].numel()
+    n = min(16, N)
+    k = min(n_patch, max(1, args.imitate_batch // n))
     losses = []
     for _ in range(steps):
-        idx = torch.randint(N, (min(16, N),))
-        b = {k: v[idx.to(v.device)] for k, v in data.items()}
-        batch = dict(obs=b["obs"], prev0=b["prev"][:, 0], act=b["prev"][:, 1:], rows_ok=b["ok"],
-                     h0=b["prev"].new_zeros((len(idx), b["prev"][0, 0].numel(), actor.cfg.hidden)),
-                     t0=torch.zeros(len(idx), dtype=torch.long, device=b["ok"].device))
-        a = unroll(actor, batch, L, args.reset_every, cfg=actor.cfg)
-        m = b["ok"][..., None, None].to(a.dtype)
-        loss = (((a - b["target"]) ** 2) * m).sum() / (m.sum() * a[0, 0].numel()).clamp(min=1)
+        idx = torch.randint(N, (n,))
+        b = {key: v[idx.to(v.device)] for key, v in data.items()}
+        dev = b["ok"].device
+        rows = torch.arange(n, device=dev)[:, None]
+        sel = torch.rand(n, n_patch).argsort(1)[:, :k].to(dev)                    # (n, k) patches
+        h = b["prev"].new_zeros((n * k, cfg.hidden))
+        err = 0
+        for j in range(L):
+            o = P.make_observation(b["obs"][:, j, 0], b["obs"][:, j, 1], b["prev"][:, j], cfg.patch, cfg.obs_scale)
+            a, h = actor(o.view(n, n_patch, *o.shape[1:])[rows, sel].flatten(0, 1), h)
+            gap = a.view(n, k) - b["target"][:, j].flatten(1)[rows, sel]
+            err = err + (gap ** 2 * b["ok"][:, j, None].to(a.dtype)).sum()
+        loss = err / (b["ok"].sum() * k).clamp(min=1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(actor.parameters(), args.grad_clip)
         opt.step()
         losses.append(loss.detach())
+        if bar is not None:
+            bar.update(1)
     return float(losses[0]), float(losses[-1])
 
 
@@ -881,13 +895,16 @@ def imitate_opposition(flow, ctrl, bank, rng, args, learner, state, log_path):
     as the expert, the first rolled in by the expert, the second by the fitted actor, each
     followed by --imitate-steps of regression on all the data so far; the target actor is then
     set to the actor. Logged as 'imitation' lines, the roll-ins' DR included."""
+    from tqdm import tqdm
     data = None
     for rnd, expert in enumerate((True, False), 1):
         t0 = time.perf_counter()
-        new, dr, unstable = imitation_rollin(flow, ctrl, bank, rng, args, state["dpdx0"],
-                                             args.imitate_opposition // 2, expert)
+        with tqdm(desc=f"imitation {rnd}: roll-in", unit="act") as bar:
+            new, dr, unstable = imitation_rollin(flow, ctrl, bank, rng, args, state["dpdx0"],
+                                                 args.imitate_opposition // 2, expert, bar)
         data = new if data is None else {k: torch.cat([data[k], new[k]]) for k in data}
-        first, last = fit_imitation(learner.actor, data, args, args.imitate_steps)
+        with tqdm(total=args.imitate_steps, desc=f"imitation {rnd}: fit", unit="step") as bar:
+            first, last = fit_imitation(learner.actor, data, args, args.imitate_steps, bar)
         n = int(new["ok"].numel())
         state["imitation_actuations"] = state.get("imitation_actuations", 0) + n
         log_entry(state, log_path, dict(kind="imitation", round=rnd, rolled_in_by="opposition" if expert else "actor",
