@@ -109,6 +109,8 @@ class Config:
                           "float32", choices=("auto", "float32", "float64"))
     threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
     eager: bool = S.option(False, "no torch.compile / CUDA graphs (debugging; much slower on GPU)")
+    compile: bool = S.option(False, "torch.compile the solver on the CPU as well (on CUDA it is on unless --eager): "
+                             "mfu float32, 2 threads, 26 ms a flow-step against 120 eager, after ~35 s of compiling")
     resume: bool = S.option(False, "continue RUNS_DIR/NAME/checkpoint.pt with its saved settings (only --run-name, "
                             "--runs-dir, --save-every, --stop-after, --save-fields, --progress, --device and --threads are "
                             "taken from the command line)")
@@ -206,6 +208,8 @@ def check_settings(cfg: Config):
             raise EvalError(f"{flag(k)} {getattr(cfg, k)}: must be >= 0")
     if cfg.det_index < 1 and cfg.det_index != -1:
         raise EvalError(f"--det-index {cfg.det_index}: must be >= 1 (or -1, the preset's)")
+    if cfg.eager and cfg.compile:
+        raise EvalError("--eager and --compile contradict each other: choose one")
     for k in ("spinup_time", "settle"):
         v = getattr(cfg, k)
         if not (v == -1 or 0 <= v < math.inf):
@@ -503,7 +507,7 @@ def select_cases(cfg: Config) -> list[Case]:
 
 
 def solver_config(cfg: Config) -> S.Config:
-    over = dict(compile=False, cuda_graph=False) if cfg.eager else {}
+    over = dict(compile=False, cuda_graph=False) if cfg.eager else dict(compile=True) if cfg.compile else {}
     return S.grid_config(cfg.preset, cfg.nx, cfg.ny, cfg.nz, cfg.det_index, **over)
 
 

@@ -130,6 +130,7 @@ CASES = [
      _pickled_policy("pickled.pt"), "only weights-only files are read"),
     ("eval-resume-nothing", "evaluate.py", ["--resume", "--run-name", "e"], None, "--resume: no runs/e/checkpoint.pt"),
     ("eval-resume-no-name", "evaluate.py", ["--resume"], None, "--resume needs --run-name"),
+    ("eval-eager-compile", "evaluate.py", ["--eager", "--compile"], None, "contradict each other"),
     ("eval-previous-run", "evaluate.py", EVAL, _touch("runs/e/summary.json", "runs/e/stats_noctrl.h5"),
      "holds a previous run"),
     ("eval-unfinished-run", "evaluate.py", EVAL, _touch("runs/e/checkpoint.pt"), "--resume to continue it"),
