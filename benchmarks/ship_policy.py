@@ -5,9 +5,10 @@ to its metadata, from evaluate.py summaries of that same file:
   shipped_dr       {summary label: DR, its block standard error, window, initial field, net saving, DR of
                     opposition control in the same run, evaluate.py's commit}, one entry per --eval
   shipped_from     the source file and its sha256; shipped_commit; saved_at becomes the shipping time
-The training metadata (command, commit, env_actuations, updates, ...) is kept as it is. An --eval whose
-gru_marl (or es) case ran another policy file (its sha256, else its file name) is refused: the numbers
-would not be this policy's.
+The training metadata (command, commit, env_actuations, updates, ...) is kept as it is. The case of each
+summary is the one that ran this very file (by sha256; --case names it instead); an --eval whose case
+ran another policy file (its sha256, else its file name) is refused: the numbers would not be this
+policy's.
 A JSON twin (OUT with .json) holds the metadata for a reader without torch.
 
 Launch:
@@ -32,7 +33,8 @@ class Args:
     out: str = S.option("policies/gru_marl_mfu.pt", "the shipped file (and OUT.json beside it, .pt replaced)")
     eval: list = S.option([], "LABEL=PATH: an evaluate.py summary.json of this policy "
                           "(repeatable; e.g. mfu=..., paper=...)", action="append", metavar="LABEL=PATH")
-    case: str = S.option("gru_marl", "the case of the summaries that ran this policy", choices=("gru_marl", "es"))
+    case: str = S.option("", "the case of the summaries that ran this policy ('' = the one whose policy_sha256 is "
+                         "this file's, else gru_marl; e.g. es, or a NAME of evaluate.py --policy NAME=PATH)")
 
 
 def eval_entry(path: str, case: str, policy_path: str, policy_sha: str) -> dict:
@@ -42,6 +44,8 @@ def eval_entry(path: str, case: str, policy_path: str, policy_sha: str) -> dict:
         s = json.load(open(path))
     except ValueError as e:
         raise S.SolverError(f"--eval {path}: not JSON ({S.one_line(e)})") from None
+    if not case:   # the case that ran this very file
+        case = next((k for k, c in s.get("cases", {}).items() if c.get("policy_sha256") == policy_sha), "gru_marl")
     c = s.get("cases", {}).get(case)
     if not c or c.get("status") != "ok" or c.get("dr") is None:
         raise S.SolverError(f"--eval {path}: no finished '{case}' case")
@@ -55,7 +59,7 @@ def eval_entry(path: str, case: str, policy_path: str, policy_sha: str) -> dict:
     cfg = s.get("config", {})
     return dict({k: c.get(k) for k in keys}, preset=s.get("preset"), grid=s.get("grid"), init=cfg.get("init"),
                 init_member=cfg.get("init_member"), device_name=s.get("device_name"),
-                git_commit=s.get("git_commit"), summary=S.project_path(path),
+                git_commit=s.get("git_commit"), summary=S.project_path(path), case=case,
                 opposition_dr=opp.get("dr"), opposition_dr_se=opp.get("dr_se"))
 
 

@@ -388,12 +388,12 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
     policy.save_policy(src, net, {"stage": "marl-pretrain", "env_actuations": 1234, "command": "x"})
     policy.save_policy(other, policy.PolicyNet(), {})
 
-    def summary(name, pol):
+    def summary(name, pol, case_name="gru_marl"):
         case = dict(status="ok", dr=0.25, dr_se=0.01, net_saving=0.24, t_window=100.0, n_blocks=8,
                     policy=str(pol), policy_sha256=S.file_sha256(pol))
         p = tmp_path / name
         p.write_text(json.dumps(dict(preset="mfu", grid=[64, 64, 100], git_commit="abc", config=dict(init="b.h5"),
-                                     cases=dict(gru_marl=case, opposition=dict(status="ok", dr=0.2)))))
+                                     cases={case_name: case, "opposition": dict(status="ok", dr=0.2)})))
         return p
     out = tmp_path / "ship" / "gru_marl_mfu.pt"
     cmd = [sys.executable, os.path.join(root, "benchmarks", "ship_policy.py"), "--policy", str(src), "--out", str(out)]
@@ -406,6 +406,10 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
     assert meta["shipped_dr"]["mfu"]["dr"] == 0.25 and meta["shipped_dr"]["mfu"]["opposition_dr"] == 0.2
     assert meta["shipped_from_sha256"] == S.file_sha256(src)
     assert json.load(open(out.with_suffix(".json")))["shipped_dr"]["mfu"]["dr_se"] == 0.01
+    # an evaluate.py --policy NAME=PATH case is found by the file's sha256
+    r = subprocess.run(cmd + ["--eval", f"long={summary('named.json', src, 'mine')}"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert policy.load_policy(out)[1]["shipped_dr"]["long"]["case"] == "mine"
     before = out.read_bytes()
     r = subprocess.run(cmd + ["--eval", f"mfu={summary('bad.json', other)}"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.splitlines()) == 1 and "not " in r.stderr, r.stderr
