@@ -110,7 +110,8 @@ class Config:
     threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
     eager: bool = S.option(False, "no torch.compile / CUDA graphs (debugging; much slower on GPU)")
     compile: bool = S.option(False, "torch.compile the solver on the CPU as well (on CUDA it is on unless --eager): "
-                             "mfu float32, 2 threads, 26 ms a flow-step against 120 eager, after ~35 s of compiling")
+                             "mfu float32, 2 threads, 17.5 ms a flow-step against 101 eager (BENCHMARKS.md, CPU), after ~40 s of "
+                             "compiling")
     resume: bool = S.option(False, "continue RUNS_DIR/NAME/checkpoint.pt with its saved settings (only --run-name, "
                             "--runs-dir, --save-every, --stop-after, --save-fields, --progress, --device and --threads are "
                             "taken from the command line)")
