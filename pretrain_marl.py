@@ -838,7 +838,7 @@ def imitation_rollin(flow, ctrl, bank, rng, args, dpdx0, n_act, expert, bar=None
             rec["obs"].append(torch.stack((u_d, w_d), 1))
             rec["prev"].append(ctrl.prev_action)
             rec["target"].append(target)
-            rec["ok"].append(alive.to(u_d.device))
+            rec["ok"].append(alive.to(u_d.device, copy=True))   # a copy: alive is updated in place below
             ww, _ = ctrl.act(u_d, w_d, override=target if expert else None)
             flow.set_wall_velocity(ww)
             flow.advance(args.steps_per_actuation)
