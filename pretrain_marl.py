@@ -813,10 +813,10 @@ SEGMENT_WINDOWS = 4   # an imitation roll-in restarts from the bank every 4 wind
 
 
 def opposition_decisions(w_d, cfg=P.PolicyConfig()):
-    """Opposition control (Choi et al. 1994) in the actor's action space: the patch mean of
-    -w'_d over s, the wall velocity per unit action, clipped to the actor's range [-1, 1]."""
-    a = F.avg_pool2d(-P.zero_mean(w_d)[:, None], cfg.patch)[:, 0] / cfg.amplitude
-    return a.clamp(-1.0, 1.0)
+    """Opposition control (policy.Opposition, Choi et al. 1994) in the actor's action space: the
+    patch mean of its wall field over s, the wall velocity per unit action, clipped to [-1, 1]."""
+    ww, _ = P.Opposition().act(None, w_d)
+    return (F.avg_pool2d(ww[:, None], cfg.patch)[:, 0] / cfg.amplitude).clamp(-1.0, 1.0)
 
 
 def imitation_rollin(flow, ctrl, bank, rng, args, dpdx0, n_act, expert, bar=None):
