@@ -1,12 +1,16 @@
 """Bad command lines and bad inputs of solver.py, refine_es.py, pretrain_marl.py and evaluate.py,
-each run as a subprocess in a folder of its own: exactly one line on stderr, starting with
-'error:', exit status 2, and nothing written (no new file or folder). Every case fails before any simulation, so the
-table runs in about the time of the scripts' imports (a few cases at a time)."""
+each run in a folder of its own: exactly one line on stderr, starting with 'error:', exit status 2,
+and nothing written (no new file or folder). Every case fails before any simulation. The first case
+of each script runs as a subprocess of its own (what a user sees, import-time output included); the
+rest run in two worker processes that import torch once and run each script as __main__
+(runpy), which spares the table ~60 subprocess start-ups of torch."""
 import argparse
+import json
 import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -148,24 +152,68 @@ def _listing(d):
     return out
 
 
-def _run(case, base):
+# runs [script, args, folder] triples as `python script args` would, in one process: the exit
+# status and stderr of each, as JSON on stdout
+WORKER = r"""
+import contextlib, io, json, os, runpy, sys
+out = []
+for script, args, d in json.load(sys.stdin):
+    os.chdir(d)
+    sys.argv, err, rc = [script, *args], io.StringIO(), 0
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            runpy.run_path(script, run_name="__main__")
+        except SystemExit as e:
+            rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        except BaseException as e:
+            rc = 1
+            print(f"Traceback (uncaught) {type(e).__name__}: {e}", file=sys.stderr)
+    out.append([rc, err.getvalue()])
+sys.__stdout__.write(json.dumps(out))
+"""
+
+
+def _prepare(case, base):
     name, script, args, setup, _ = case
     d = os.path.join(base, name)
     os.makedirs(d)
     if setup:
         setup(d)
-    before = _listing(d)
-    r = subprocess.run([sys.executable, os.path.join(ROOT, script), *args], cwd=d, env=ENV,
-                       capture_output=True, text=True, timeout=300)
-    return r, before, _listing(d)
+    return [os.path.join(ROOT, script), args, d]
+
+
+def _cold(job):
+    r = subprocess.run([sys.executable, job[0], *job[1]], cwd=job[2], env=ENV, capture_output=True,
+                       text=True, timeout=300)
+    return r.returncode, r.stderr
+
+
+def _warm(jobs):
+    r = subprocess.run([sys.executable, "-c", WORKER], input=json.dumps(jobs), env=ENV, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout)
 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
     base = str(tmp_path_factory.mktemp("cli"))
-    with ThreadPoolExecutor(max_workers=4) as pool:
-        runs = list(pool.map(lambda c: _run(c, base), CASES))
-    return {c[0]: r for c, r in zip(CASES, runs)}
+    jobs = [_prepare(c, base) for c in CASES]
+    before = [_listing(j[2]) for j in jobs]
+    first = {}
+    for i, c in enumerate(CASES):
+        first.setdefault(c[1], i)
+    cold = sorted(first.values())
+    warm = [i for i in range(len(CASES)) if i not in first.values()]
+    halves = [warm[0::2], warm[1::2]]
+    with ThreadPoolExecutor(max_workers=len(cold) + 2) as pool:
+        cold_runs = pool.map(lambda i: _cold(jobs[i]), cold)
+        warm_runs = pool.map(lambda h: _warm([jobs[i] for i in h]), halves)
+        runs = dict(zip(cold, cold_runs))
+        for h, rs in zip(halves, warm_runs):
+            runs.update(zip(h, rs))
+    return {c[0]: (SimpleNamespace(returncode=runs[i][0], stderr=runs[i][1]), before[i], _listing(jobs[i][2]))
+            for i, c in enumerate(CASES)}
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
