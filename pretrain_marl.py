@@ -1223,8 +1223,7 @@ def train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run
 
 
 def train(args, cfg, device, ckpt):
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    S.set_threads(args.threads)
     dtype = getattr(torch, args.dtype)
     run_dir = os.path.join(args.runs_dir, args.run_name)
     os.makedirs(run_dir, exist_ok=True)

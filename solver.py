@@ -38,6 +38,7 @@ Channel, which steps the batch; statistics; I/O; the command line.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import functools
 import json
@@ -1732,9 +1733,29 @@ THREADS_HELP = ("CPU torch threads (1 is the robust choice on a small shared mac
 
 
 def set_threads(n: int) -> None:
-    """--threads: n > 0 sets torch's CPU threads to n; 0 keeps torch's default."""
+    """--threads: n > 0 sets torch's CPU threads to n; 0 keeps torch's default. Also keeps freed
+    CPU memory in the process (keep_freed_memory)."""
     if n > 0:
         torch.set_num_threads(n)
+    keep_freed_memory()
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep freed blocks for reuse instead of returning them to the OS. By
+    default a block above its mmap threshold (at most 32 MiB) is unmapped when freed and faulted
+    back in page by page when the next step allocates it again: a paper-grid field of two flows in
+    float32 is 52 MiB, and a compiled paper step of B = 2 on 2 threads took 1552 ms so against 911
+    with the memory kept (BENCHMARKS.md, CPU). Process-wide, like CUDA's
+    caching allocator; a MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_ the user set wins, and
+    off glibc this does nothing. True if set here."""
+    if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        big = ctypes.c_int(2 ** 31 - 1)                 # mallopt takes a C int
+        return bool(libc.mallopt(-3, big)) and bool(libc.mallopt(-1, big))   # M_MMAP_, M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        return False
 
 
 def grid_config(preset: str, nx: int = 0, ny: int = 0, nz: int = 0, det_index: int = -1, **overrides) -> Config:

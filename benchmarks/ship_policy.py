@@ -8,12 +8,15 @@ to its metadata, from evaluate.py summaries of that same file:
 The training metadata (command, commit, env_actuations, updates, ...) is kept as it is. The case of each
 summary is the one that ran this very file (by sha256; --case names it instead); an --eval whose case
 ran another policy file (its sha256, else its file name) is refused: the numbers would not be this
-policy's.
+policy's. A summary of the copy already shipped at OUT from this same file counts as this file's, so a
+shipped policy gains the evaluations run on it by shipping again with all its --eval.
 A JSON twin (OUT with .json) holds the metadata for a reader without torch.
 
 Launch:
     python benchmarks/ship_policy.py --policy runs/mfu_marl/policy.pt --eval mfu=runs/eval_mfu/summary.json
     python benchmarks/ship_policy.py --eval mfu=runs/eval_mfu/summary.json --eval paper=runs/eval_paper/summary.json
+    python benchmarks/ship_policy.py --policy runs/mfu_imitation/policy.pt --out policies/opposition_imitation_mfu.pt \
+        --eval mfu=runs/eval_mfu_imitation/summary.json --eval paper=runs/eval_paper_imitation50/summary.json
 """
 from __future__ import annotations
 
@@ -37,7 +40,9 @@ class Args:
                          "this file's, else gru_marl; e.g. es, or a NAME of evaluate.py --policy NAME=PATH)")
 
 
-def eval_entry(path: str, case: str, policy_path: str, policy_sha: str) -> dict:
+def eval_entry(path: str, case: str, policy_path: str, shas: set) -> dict:
+    """The numbers of one summary's case that ran this policy (shas: the sha256 of its file and of its
+    shipped copy)."""
     if not os.path.isfile(path):
         raise S.SolverError(f"--eval {path}: not found")
     try:
@@ -45,13 +50,13 @@ def eval_entry(path: str, case: str, policy_path: str, policy_sha: str) -> dict:
     except ValueError as e:
         raise S.SolverError(f"--eval {path}: not JSON ({S.one_line(e)})") from None
     if not case:   # the case that ran this very file
-        case = next((k for k, c in s.get("cases", {}).items() if c.get("policy_sha256") == policy_sha), "gru_marl")
+        case = next((k for k, c in s.get("cases", {}).items() if c.get("policy_sha256") in shas), "gru_marl")
     c = s.get("cases", {}).get(case)
     if not c or c.get("status") != "ok" or c.get("dr") is None:
         raise S.SolverError(f"--eval {path}: no finished '{case}' case")
     sha, ran = c.get("policy_sha256"), os.path.basename(str(c.get("policy") or ""))
     # summaries written before evaluate.py recorded the sha256 are matched by file name
-    if sha and sha != policy_sha or not sha and ran and ran != os.path.basename(policy_path):
+    if sha and sha not in shas or not sha and ran and ran != os.path.basename(policy_path):
         raise S.SolverError(f"--eval {path}: its '{case}' case ran {c.get('policy')}, not {policy_path}")
     opp = s["cases"].get("opposition", {})
     keys = ("dr", "dr_se", "net_saving", "t_window", "n_blocks", "block_time", "block_plateau", "u_tau",
@@ -71,12 +76,15 @@ def main(argv=None) -> int:
 def run(a: Args) -> int:
     net, meta = P.load_policy(a.policy)
     sha = S.file_sha256(a.policy)
+    shas = {sha}
+    if os.path.isfile(a.out) and P.load_policy(a.out)[1].get("shipped_from_sha256") == sha:
+        shas.add(S.file_sha256(a.out))                    # the copy shipped from this file before
     shipped = {}
     for item in a.eval:
         label, sep, path = item.partition("=")
         if not sep or not label or not path:
             raise S.SolverError(f"--eval {item!r}: give LABEL=PATH")
-        shipped[label] = eval_entry(path, a.case, a.policy, sha)
+        shipped[label] = eval_entry(path, a.case, a.policy, shas)
     meta = dict(meta, shipped_dr=shipped, shipped_from=S.project_path(a.policy),
                 shipped_from_sha256=sha, shipped_commit=S.git_commit())
     meta.pop("saved_at", None)                            # save_policy stamps the shipping time

@@ -410,6 +410,13 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
     r = subprocess.run(cmd + ["--eval", f"long={summary('named.json', src, 'mine')}"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert policy.load_policy(out)[1]["shipped_dr"]["long"]["case"] == "mine"
+    # a summary of the shipped copy counts as the source's when shipping again
+    copy = tmp_path / "copy.pt"
+    copy.write_bytes(out.read_bytes())
+    r = subprocess.run(cmd + ["--eval", f"mfu={summary('good.json', src)}", "--eval",
+                              f"paper={summary('copy.json', copy, 'mine')}"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert set(policy.load_policy(out)[1]["shipped_dr"]) == {"mfu", "paper"}
     before = out.read_bytes()
     r = subprocess.run(cmd + ["--eval", f"mfu={summary('bad.json', other)}"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.splitlines()) == 1 and "not " in r.stderr, r.stderr
