@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
-from types import SimpleNamespace
 
 import pytest
 import torch
@@ -197,33 +196,28 @@ def _warm(jobs):
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
+    """{case id: (exit status, stderr, the folder's listing before, after)}."""
     base = str(tmp_path_factory.mktemp("cli"))
     jobs = [_prepare(c, base) for c in CASES]
     before = [_listing(j[2]) for j in jobs]
-    first = {}
-    for i, c in enumerate(CASES):
-        first.setdefault(c[1], i)
-    cold = sorted(first.values())
-    warm = [i for i in range(len(CASES)) if i not in first.values()]
+    cold = sorted({c[1]: i for i, c in reversed(list(enumerate(CASES)))}.values())   # each script's first
+    warm = [i for i in range(len(CASES)) if i not in cold]
     halves = [warm[0::2], warm[1::2]]
     with ThreadPoolExecutor(max_workers=len(cold) + 2) as pool:
-        cold_runs = pool.map(lambda i: _cold(jobs[i]), cold)
-        warm_runs = pool.map(lambda h: _warm([jobs[i] for i in h]), halves)
-        runs = dict(zip(cold, cold_runs))
-        for h, rs in zip(halves, warm_runs):
+        runs = dict(zip(cold, pool.map(lambda i: _cold(jobs[i]), cold)))
+        for h, rs in zip(halves, pool.map(lambda h: _warm([jobs[i] for i in h]), halves)):
             runs.update(zip(h, rs))
-    return {c[0]: (SimpleNamespace(returncode=runs[i][0], stderr=runs[i][1]), before[i], _listing(jobs[i][2]))
-            for i, c in enumerate(CASES)}
+    return {c[0]: (*runs[i], before[i], _listing(jobs[i][2])) for i, c in enumerate(CASES)}
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(results, case):
-    r, before, after = results[case[0]]
-    lines = r.stderr.splitlines()
-    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr[-2000:]
+    rc, stderr, before, after = results[case[0]]
+    lines = stderr.splitlines()
+    assert rc == 2, (rc, stderr[-2000:])
+    assert len(lines) == 1 and lines[0].startswith("error: "), stderr[-2000:]
     assert case[4] in lines[0], lines[0]
     # no torch advice, no other program's flags, no terminal escape codes
     for bad in ("Traceback", "weights_only", "allow_pickle=True", "\x1b"):
-        assert bad not in r.stderr, (bad, lines[0])
+        assert bad not in stderr, (bad, lines[0])
     assert after == before, sorted(after - before)
