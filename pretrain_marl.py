@@ -178,6 +178,9 @@ class Args:
     critic_pool: str = arg("flatten", "flatten (reference) or mean (shift-invariant)")
     learner_precision: str = arg("tf32", "learner matmuls: fp32 (exact) or tf32 (CUDA only, the solver untouched: "
                                          "switched on around the updates alone); CPU runs are fp32")
+    learner_compile: bool = arg(True, "torch.compile the actor's per-actuation step inside the updates (CUDA only): "
+                                      "it fuses the patch CNN's norm, ReLU and pooling, which bound the update; "
+                                      "equal to eager to round-off; kept per invocation on --resume")
     noise_start: float = arg(0.15, "exploration std on the raw action at the start")
     noise_end: float = arg(0.01, "exploration std at the end of the decay")
     noise_decay_actuations: typing.Optional[int] = arg(
@@ -501,6 +504,11 @@ class Learner:
             p.requires_grad_(False)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=args.critic_lr)
+        # the unrolls call the actors 2(K + L) + 1 times an update on (N * Py * Px) patches: compiled
+        # views share the modules' parameters (the state dict is the eager modules')
+        compile_ = args.learner_compile and torch.device(device).type == "cuda"
+        self.actor_step_fn, self.actor_targ_step_fn = (
+            (torch.compile(m, dynamic=False) if compile_ else m) for m in (self.actor, self.actor_targ))
 
     def _rows(self, batch, x, lo, hi):
         return x[:, lo:hi].reshape(-1, *x.shape[2:])
@@ -511,7 +519,7 @@ class Learner:
         prev, obs = prev_actions(batch), batch["obs"]
         m = batch["steps_ok"][:, K:].to(obs.dtype)                                # (N, L)
         with torch.no_grad():
-            a2 = unroll(self.actor_targ, batch, W + 1, a.reset_every)[:, K + 1:]
+            a2 = unroll(self.actor_targ_step_fn, batch, W + 1, a.reset_every)[:, K + 1:]
             if a.target_noise > 0:
                 a2 = (a2 + (a.target_noise * torch.randn_like(a2)).clamp(-0.5, 0.5)).clamp(-1, 1)
             q2 = self.critic_targ(self._rows(batch, obs, K + 1, W + 1), self._rows(batch, prev, K + 1, W + 1),
@@ -526,7 +534,7 @@ class Learner:
     def actor_loss(self, batch):
         a, K = self.args, self.args.burn_in
         W = K + a.seq_len
-        act = unroll(self.actor, batch, W, a.reset_every, grad_from=K)          # (N, W, Py, Px) raw
+        act = unroll(self.actor_step_fn, batch, W, a.reset_every, grad_from=K)        # (N, W, Py, Px) raw
         at, prev, obs = act[:, K:], prev_actions(batch), batch["obs"]
         m = batch["steps_ok"][:, K:].to(obs.dtype)
         n = m.sum().clamp(min=1)
@@ -1027,6 +1035,7 @@ def setup(argv):
         except TypeError as e:
             raise ConfigError(f"checkpoint settings do not fit this version of pretrain_marl.py ({e})") from None
         args.resume, args.device, args.threads, args.runs_dir = True, cli.device, cli.threads, cli.runs_dir
+        args.learner_compile = cli.learner_compile
         args.time_budget = cli.time_budget
         args.run_name = cli.run_name   # a run folder copied under another name writes where it now is
         if cli.episodes is not None:

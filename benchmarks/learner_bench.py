@@ -1,7 +1,8 @@
 """Time one MADDPG update of pretrain_marl.Learner (critic step + actor step + Polyak) on
 synthetic windows of the mfu preset's shape: batch 128 windows of K + L = 4 + 16 actuations,
-16 x 16 patches, 64 x 64 wall. Rows: fp32 matmuls, TF32 matmuls (the default on CUDA), and
-bf16 autocast (timing only: the Q values, ~100, would keep 3 significant digits).
+16 x 16 patches, 64 x 64 wall. Rows (--rows): fp32 matmuls, TF32 matmuls (the default on CUDA),
+bf16 autocast (timing only: the Q values, ~100, would keep 3 significant digits), each eager or
+with the actor's step compiled ('+compile', pretrain_marl's --learner-compile, the CUDA default).
 
     python benchmarks/learner_bench.py --out results/bench/learner.json     # on the GPU
 """
@@ -32,6 +33,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=20, help="timed updates per row")
     ap.add_argument("--batch-size", type=int, default=128, help="windows per update")
+    ap.add_argument("--rows", default="tf32,tf32+compile",
+                    help="comma list of fp32, tf32, bf16-autocast, each optionally +compile")
     ap.add_argument("--out", default="", help="JSON file for the rows ('' = print only)")
     a = ap.parse_args()
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -42,11 +45,15 @@ def main():
     grid, patches = (64, 64), (16, 16)
     batch = windows(a.batch_size, args.burn_in, args.seq_len, grid, patches, dev)
     rows = []
-    for name in ("fp32", "tf32", "bf16-autocast"):
-        args.learner_precision = "tf32" if name == "tf32" else "fp32"
+    for name in a.rows.split(","):
+        prec, _, comp = name.partition("+")
+        if prec not in ("fp32", "tf32", "bf16-autocast") or comp not in ("", "compile"):
+            sys.exit(f"learner_bench.py: error: unknown row {name!r} (fp32, tf32, bf16-autocast, +compile)")
+        args.learner_precision = "tf32" if prec == "tf32" else "fp32"
+        args.learner_compile = comp == "compile"
         torch.manual_seed(0)
         learner = pm.Learner(args, grid, dev, torch.float32)
-        amp = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=name == "bf16-autocast")
+        amp = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=prec == "bf16-autocast")
 
         def step():
             with learner.precision(), amp:
