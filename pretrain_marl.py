@@ -159,7 +159,9 @@ class Args:
     actor_lr: float = arg(3e-5, "Adam step size of the actor")
     critic_lr: float = arg(5e-4, "Adam step size of the critic(s)")
     grad_clip: float = arg(0.5, "gradient-norm clip of actor and critic")
-    batch_size: typing.Optional[int] = arg(None, "windows per gradient step [demo 4, mfu 128]")
+    batch_size: typing.Optional[int] = arg(None, "windows per gradient step [demo 4, mfu 32; the reference's 128 cost "
+                                                 "0.41 s an update on an H200, 2.3 h for the schedule's 20,160 "
+                                                 "updates; each window carries all 256 patches' sequences]")
     seq_len: typing.Optional[int] = arg(None, "L, actuations per window that carry losses [demo 4, mfu 16]")
     burn_in: typing.Optional[int] = arg(None, "K, actuations that only refresh the stored GRU state [demo 2, mfu 4]")
     updates_per_env_actuation: typing.Optional[float] = arg(
@@ -209,7 +211,7 @@ PRESET_DEFAULTS = {
                  buffer_size=2000, spinup_time=20.0, bank_members=1, baseline_actuations=4, eval_every=0,
                  save_every=1),
     "mfu": dict(envs=32, episodes=18, episode_actuations=350, steps_per_actuation=50, seq_len=16, burn_in=4,
-                batch_size=128, updates_per_env_actuation=0.1, learning_starts=1800, random_actuations=1800,
+                batch_size=32, updates_per_env_actuation=0.1, learning_starts=1800, random_actuations=1800,
                 buffer_size=1688, noise_decay_actuations=270000, spinup_time=300.0, bank_members=8,
                 baseline_actuations=40, eval_every=6, save_every=1),
 }
