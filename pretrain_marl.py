@@ -180,9 +180,9 @@ class Args:
     critic_pool: str = arg("flatten", "flatten (reference) or mean (shift-invariant)")
     learner_precision: str = arg("tf32", "learner matmuls: fp32 (exact) or tf32 (CUDA only, the solver untouched: "
                                          "switched on around the updates alone); CPU runs are fp32")
-    learner_compile: bool = arg(True, "torch.compile the actor's per-actuation step inside the updates (CUDA only): "
-                                      "it fuses the patch CNN's norm, ReLU and pooling, which bound the update; "
-                                      "equal to eager to round-off; kept per invocation on --resume")
+    learner_compile: bool = arg(True, "torch.compile the actors' per-actuation step and the critics inside the "
+                                      "updates (CUDA only): it fuses the CNNs' norm, ReLU and pooling, which bound "
+                                      "the update; equal to eager to round-off; set per invocation on --resume")
     noise_start: float = arg(0.15, "exploration std on the raw action at the start")
     noise_end: float = arg(0.01, "exploration std at the end of the decay")
     noise_decay_actuations: typing.Optional[int] = arg(
@@ -506,11 +506,13 @@ class Learner:
             p.requires_grad_(False)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=args.critic_lr)
-        # the unrolls call the actors 2(K + L) + 1 times an update on (N * Py * Px) patches: compiled
-        # views share the modules' parameters (the state dict is the eager modules')
+        # the unrolls call the actors 2(K + L) + 1 times an update on (N * Py * Px) patches, the critics
+        # run 3 times on N * L walls: compiled views share the modules' parameters (the state dict is
+        # the eager modules')
         compile_ = args.learner_compile and torch.device(device).type == "cuda"
-        self.actor_step_fn, self.actor_targ_step_fn = (
-            (torch.compile(m, dynamic=False) if compile_ else m) for m in (self.actor, self.actor_targ))
+        self.actor_step_fn, self.actor_targ_step_fn, self.critic_fn, self.critic_targ_fn = (
+            (torch.compile(m, dynamic=False) if compile_ else m)
+            for m in (self.actor, self.actor_targ, self.critic, self.critic_targ))
 
     def _rows(self, batch, x, lo, hi):
         return x[:, lo:hi].reshape(-1, *x.shape[2:])
@@ -524,11 +526,11 @@ class Learner:
             a2 = unroll(self.actor_targ_step_fn, batch, W + 1, a.reset_every)[:, K + 1:]
             if a.target_noise > 0:
                 a2 = (a2 + (a.target_noise * torch.randn_like(a2)).clamp(-0.5, 0.5)).clamp(-1, 1)
-            q2 = self.critic_targ(self._rows(batch, obs, K + 1, W + 1), self._rows(batch, prev, K + 1, W + 1),
+            q2 = self.critic_targ_fn(self._rows(batch, obs, K + 1, W + 1), self._rows(batch, prev, K + 1, W + 1),
                                   a2.reshape(-1, *a2.shape[2:])).amin(0).view_as(m)
             y = batch["rew"][:, K:] + a.gamma * q2
-        q = self.critic(self._rows(batch, obs, K, W), self._rows(batch, prev, K, W),
-                        self._rows(batch, batch["act"], K, W)).view(-1, *m.shape)
+        q = self.critic_fn(self._rows(batch, obs, K, W), self._rows(batch, prev, K, W),
+                           self._rows(batch, batch["act"], K, W)).view(-1, *m.shape)
         n = m.sum().clamp(min=1)
         loss = (((q - y) ** 2) * m).sum() / n
         return loss, dict(critic_loss=loss.detach(), q=(q[0].detach() * m).sum() / n)
@@ -541,8 +543,8 @@ class Learner:
         m = batch["steps_ok"][:, K:].to(obs.dtype)
         n = m.sum().clamp(min=1)
         avg = lambda x: (x * m).sum() / n
-        q = self.critic(self._rows(batch, obs, K, W), self._rows(batch, prev, K, W),
-                        at.reshape(-1, *at.shape[2:]))[0].view_as(m)
+        q = self.critic_fn(self._rows(batch, obs, K, W), self._rows(batch, prev, K, W),
+                           at.reshape(-1, *at.shape[2:]))[0].view_as(m)
         # the penalties of Eq. (fitness) as the reference's actor loss takes them (its
         # differentiable_zero_mean): temporal, spatial and energy of the zero-mean decisions a - abar
         # (the wall sees only those), the mean term of the raw a; temporal pairs (j-1, j) need both

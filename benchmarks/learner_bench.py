@@ -1,8 +1,9 @@
 """Time one MADDPG update of pretrain_marl.Learner (critic step + actor step + Polyak) on
-synthetic windows of the mfu preset's shape: batch 128 windows of K + L = 4 + 16 actuations,
+synthetic windows of the mfu preset's shape: its batch of windows of K + L = 4 + 16 actuations,
 16 x 16 patches, 64 x 64 wall. Rows (--rows): fp32 matmuls, TF32 matmuls (the default on CUDA),
 bf16 autocast (timing only: the Q values, ~100, would keep 3 significant digits), each eager or
-with the actor's step compiled ('+compile', pretrain_marl's --learner-compile, the CUDA default).
+with the actors and critics compiled ('+compile', pretrain_marl's --learner-compile, the CUDA
+default).
 
     python benchmarks/learner_bench.py --out results/bench/learner.json     # on the GPU
 """
@@ -32,7 +33,8 @@ def windows(n, K, L, grid, patches, device):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=20, help="timed updates per row")
-    ap.add_argument("--batch-size", type=int, default=128, help="windows per update")
+    ap.add_argument("--batch-size", type=int, default=pm.PRESET_DEFAULTS["mfu"]["batch_size"],
+                    help="windows per update (default: the mfu preset's)")
     ap.add_argument("--rows", default="tf32,tf32+compile",
                     help="comma list of fp32, tf32, bf16-autocast, each optionally +compile")
     ap.add_argument("--out", default="", help="JSON file for the rows ('' = print only)")

@@ -378,9 +378,9 @@ def test_imitation_fits_the_actor_to_opposition_control(tmp_path):
     assert meta["stage"] == "marl-pretrain, warm-started by opposition imitation" and meta["episodes"] == 1
 
 
-def test_compiled_actor_step_updates_the_same_parameters():
-    """--learner-compile (the CUDA default) runs the unrolls through torch.compile views of the
-    actors: the same update to round-off, written into the eager modules' parameters."""
+def test_compiled_learner_updates_the_same_parameters():
+    """--learner-compile (the CUDA default) runs the actors and critics through torch.compile views:
+    the same update to round-off, written into the eager modules' parameters."""
     _, batch = fake_episode()
     learners = []
     for compiled in (False, True):
@@ -390,9 +390,13 @@ def test_compiled_actor_step_updates_the_same_parameters():
         if compiled:   # the CUDA gate forced open: the compiled views over the same modules
             learner.actor_step_fn = torch.compile(learner.actor, dynamic=False)
             learner.actor_targ_step_fn = torch.compile(learner.actor_targ, dynamic=False)
+            learner.critic_fn = torch.compile(learner.critic, dynamic=False)
+            learner.critic_targ_fn = torch.compile(learner.critic_targ, dynamic=False)
         for _ in range(2):
             learner.update(batch)
         learners.append(learner)
-    for (n, p), (_, q) in zip(learners[0].actor.named_parameters(), learners[1].actor.named_parameters()):
-        torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-6, msg=n)
+    for net in ("actor", "critic", "actor_targ", "critic_targ"):
+        for (n, p), (_, q) in zip(getattr(learners[0], net).named_parameters(),
+                                  getattr(learners[1], net).named_parameters()):
+            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-6, msg=f"{net}.{n}")
     assert any((p != q).any() for p, q in zip(learners[1].actor.parameters(), start))   # it moved them
