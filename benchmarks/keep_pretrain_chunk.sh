@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Copy what one chunk of benchmarks/device_pretrain.sh brought back (its $OUT folder) into the
+# committed run folder, so that the next chunk can continue from a fresh machine:
+#   bash benchmarks/keep_pretrain_chunk.sh FOLDER [RUN]      # RUN: mfu_marl
+set -euo pipefail
+SRC=${1:?usage: keep_pretrain_chunk.sh FOLDER [RUN]}; RUN=${2:-mfu_marl}; KEEP=results/pretrain/$RUN
+[ -f "$SRC/checkpoint.pt" ] || { echo "keep_pretrain_chunk.sh: error: no checkpoint.pt in $SRC" >&2; exit 2; }
+python - "$SRC/checkpoint.pt" <<'PY'
+import sys, torch
+c = torch.load(sys.argv[1], map_location="cpu", weights_only=True)   # data, not code: refuse anything else
+print(f"checkpoint: episode {c['state']['episode']}, {c['state']['env_actuations']:,} env-actuations")
+PY
+mkdir -p "$KEEP"
+for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt eval_summary.json learner_bench.json; do
+  [ -f "$SRC/$f" ] && install -m 644 "$SRC/$f" "$KEEP/$f"   # writable copies of read-only returns
+done
+# the console log without the progress bars
+[ -f "$SRC/train.log" ] && tr '\r' '\n' < "$SRC/train.log" | grep -v -E "^(marl|spin-up|noctrl):" | grep -v '^\s*$' > "$KEEP/train.log"
+[ -f "$SRC/eval.log" ] && tr '\r' '\n' < "$SRC/eval.log" | grep -v '^\s*$' | tail -40 > "$KEEP/eval.log"
+ls -la "$KEEP"
