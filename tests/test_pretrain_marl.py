@@ -380,7 +380,11 @@ def test_imitation_fits_the_actor_to_opposition_control(tmp_path):
 
 def test_compiled_learner_updates_the_same_parameters():
     """--learner-compile (the CUDA default) runs the actors and critics through torch.compile views:
-    the same update to round-off, written into the eager modules' parameters."""
+    the same update to round-off, written into the eager modules' parameters. The aot_eager backend
+    runs the graphs (guards, autograd through them, the shared parameters) without inductor's kernel
+    build, which would take 5x longer; learner_bench's eager and +compile rows start from the same
+    seed and batch, so their critic losses compare inductor's CUDA kernels."""
+    BACKEND = "aot_eager"
     _, batch = fake_episode()
     learners = []
     for compiled in (False, True):
@@ -388,10 +392,10 @@ def test_compiled_learner_updates_the_same_parameters():
         learner = pm.Learner(small_args(), (16, 16), "cpu", torch.float32)
         start = [p.detach().clone() for p in learner.actor.parameters()]
         if compiled:   # the CUDA gate forced open: the compiled views over the same modules
-            learner.actor_step_fn = torch.compile(learner.actor, dynamic=False)
-            learner.actor_targ_step_fn = torch.compile(learner.actor_targ, dynamic=False)
-            learner.critic_fn = torch.compile(learner.critic, dynamic=False)
-            learner.critic_targ_fn = torch.compile(learner.critic_targ, dynamic=False)
+            learner.actor_step_fn = torch.compile(learner.actor, dynamic=False, backend=BACKEND)
+            learner.actor_targ_step_fn = torch.compile(learner.actor_targ, dynamic=False, backend=BACKEND)
+            learner.critic_fn = torch.compile(learner.critic, dynamic=False, backend=BACKEND)
+            learner.critic_targ_fn = torch.compile(learner.critic_targ, dynamic=False, backend=BACKEND)
         for _ in range(2):
             learner.update(batch)
         learners.append(learner)
