@@ -114,7 +114,7 @@ class Args:
     threads: int = arg(1, S.THREADS_HELP)
     seed: int = arg(1, "seed of the networks, exploration noise, replay sampling and bank draws")
     resume: bool = arg(False, "continue runs/NAME/checkpoint.pt; its settings are kept except --episodes, "
-                              "--time-budget, --device, --threads")
+                              "--time-budget, --device, --threads, --learner-compile")
     allow_pickle: bool = arg(False, "accept a checkpoint holding pickled Python objects (trusted files only)")
     time_budget: float = arg(0.0, "seconds this invocation may train (0 = no limit): it stops at the last episode "
                                   "boundary that fits, writes its checkpoint and exits 0; --resume goes on")
@@ -527,7 +527,7 @@ class Learner:
             if a.target_noise > 0:
                 a2 = (a2 + (a.target_noise * torch.randn_like(a2)).clamp(-0.5, 0.5)).clamp(-1, 1)
             q2 = self.critic_targ_fn(self._rows(batch, obs, K + 1, W + 1), self._rows(batch, prev, K + 1, W + 1),
-                                  a2.reshape(-1, *a2.shape[2:])).amin(0).view_as(m)
+                                     a2.reshape(-1, *a2.shape[2:])).amin(0).view_as(m)
             y = batch["rew"][:, K:] + a.gamma * q2
         q = self.critic_fn(self._rows(batch, obs, K, W), self._rows(batch, prev, K, W),
                            self._rows(batch, batch["act"], K, W)).view(-1, *m.shape)

@@ -20,15 +20,14 @@ if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the trainin
   LIMIT=$(( DEADLINE - $(date +%s) )); BUDGET=$(( LIMIT - 60 )); echo "training: budget $BUDGET s, hard stop $LIMIT s"
 fi
 # LIMIT: a hard stop (s) below the call's own, so that whatever was written still gets copied
-timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} \
-  > "$OUT/train.log" 2>&1; rc=$?
+train() { timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} "$@"; }
+train > "$OUT/train.log" 2>&1; rc=$?
 # the compiled learner (--learner-compile, the CUDA default) failing to build: the rest of the time eager
 if [ $rc -ne 0 ] && [ $rc -ne 124 ] && grep -q -E "_dynamo|_inductor|BackendCompilerFailed" "$OUT/train.log"; then
   [ -n "${DEADLINE:-}" ] && LIMIT=$(( DEADLINE - $(date +%s) )) && BUDGET=$(( LIMIT - 60 ))
   [ -f "runs/$RUN/checkpoint.pt" ] && ARGS="--resume"
   echo "the compiled learner failed (rc $rc): again with --no-learner-compile, budget $BUDGET s" | tee -a "$OUT/train.log"
-  timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} \
-    --no-learner-compile >> "$OUT/train.log" 2>&1; rc=$?
+  train --no-learner-compile >> "$OUT/train.log" 2>&1; rc=$?
 fi
 tr '\r' '\n' < "$OUT/train.log" | grep -v -E "^(marl|spin-up):" | tail -30
 # a bank spun up by the run (no data/mfu_bank.h5) comes back first: a resume needs the same one

@@ -7,7 +7,6 @@ score in the train DR of an episode, and the long-time uncontrolled dp/dx of the
         --out results/pretrain/mfu_marl/noctrl_baseline.json
 """
 import argparse
-import json
 import os
 import sys
 import time
@@ -62,10 +61,7 @@ def main():
         episode_dr_se=float(ep.std(ddof=1) / np.sqrt(B0)),
         first_17tu_dpdx=float(dp[:40].mean()), dpdx_per_actuation=dp.mean(1).tolist(),
         wall_s=time.perf_counter() - t0)
-    def write(tmp):
-        with open(tmp, "w") as f:
-            json.dump(out, f, indent=1)
-    S.atomic_write(a.out, write)
+    S.write_json(a.out, out, indent=1)
     print(f"{B0} members x {out['time_units']:.2f} t.u.: dpdx {out['dpdx_mean']:.6f}; "
           f"episode train DR of no control {100 * out['episode_dr_mean']:.1f} % +- {100 * out['episode_dr_se']:.1f} % "
           f"(first 17 t.u.: dpdx {out['first_17tu_dpdx']:.6f})")
