@@ -114,7 +114,7 @@ class Args:
     threads: int = arg(1, S.THREADS_HELP)
     seed: int = arg(1, "seed of the networks, exploration noise, replay sampling and bank draws")
     resume: bool = arg(False, "continue runs/NAME/checkpoint.pt; its settings are kept except --episodes, "
-                              "--time-budget, --device, --threads, --learner-compile")
+                              "--time-budget, --device, --threads, --learner-compile, --compile-cache")
     allow_pickle: bool = arg(False, "accept a checkpoint holding pickled Python objects (trusted files only)")
     time_budget: float = arg(0.0, "seconds this invocation may train (0 = no limit): it stops at the last episode "
                                   "boundary that fits, writes its checkpoint and exits 0; --resume goes on")
@@ -180,6 +180,9 @@ class Args:
     critic_pool: str = arg("flatten", "flatten (reference) or mean (shift-invariant)")
     learner_precision: str = arg("tf32", "learner matmuls: fp32 (exact) or tf32 (CUDA only, the solver untouched: "
                                          "switched on around the updates alone); CPU runs are fp32")
+    compile_cache: str = arg("", "file of compiled kernels (torch.compiler's portable cache), read at the start "
+                                 "and rewritten at the end: a run on a fresh machine of the same GPU "
+                                 "architecture and torch skips most of the compile ('' = off); per invocation")
     learner_compile: bool = arg(True, "torch.compile the actors' per-actuation step and the critics inside the "
                                       "updates (CUDA only): it fuses the CNNs' norm, ReLU and pooling, which bound "
                                       "the update; equal to eager to round-off; set per invocation on --resume")
@@ -1039,7 +1042,7 @@ def setup(argv):
         except TypeError as e:
             raise ConfigError(f"checkpoint settings do not fit this version of pretrain_marl.py ({e})") from None
         args.resume, args.device, args.threads, args.runs_dir = True, cli.device, cli.threads, cli.runs_dir
-        args.learner_compile = cli.learner_compile
+        args.learner_compile, args.compile_cache = cli.learner_compile, cli.compile_cache
         args.time_budget = cli.time_budget
         args.run_name = cli.run_name   # a run folder copied under another name writes where it now is
         if cli.episodes is not None:
@@ -1247,6 +1250,7 @@ def train(args, cfg, device, ckpt):
     print(f"run {run_dir}: preset {args.preset}, grid {cfg.nx}x{cfg.ny}x{cfg.nz}, {cfg.ny // 4}x{cfg.nx // 4} "
           f"patches, {B} envs, device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
 
+    S.load_compile_cache(args.compile_cache)
     flow, bank, bpath, compile_s = set_up_envs(args, cfg, device, dtype)
 
     # --- learner, buffer, controller; state that a checkpoint carries ---
@@ -1295,6 +1299,7 @@ def train(args, cfg, device, ckpt):
                ev["net_saving"] if ev else None, not stopped, stage)
     summary = write_summary(args, cfg, device, state, ev, stopped, state["dpdx0"], bpath, sha, train_wall,
                             setup_s, compile_s, run_dir)
+    S.save_compile_cache(args.compile_cache)
     speed = (f"{summary['env_steps_per_s']:.0f} env-steps/s = {summary['actuations_per_s']:.1f} env-actuations/s "
              f"overall ({summary['env_only_steps_per_s']:.0f} env-steps/s in the solver + policy alone), "
              f"{summary['ms_per_update']:.1f} ms per update")

@@ -1304,6 +1304,48 @@ def file_sha256(path: str) -> str:
     return h.hexdigest()
 
 
+def load_compile_cache(path: str) -> bool:
+    """Read torch.compile's portable cache (torch.compiler.save_cache_artifacts) written by an earlier
+    run on the same GPU architecture and torch version: the kernels it holds are loaded instead of
+    rebuilt, so a fresh machine skips most of the compile. A missing or unusable file only costs the
+    full compile (a message says why); True when it was loaded."""
+    if not path or not os.path.isfile(path):
+        return False
+    try:
+        with open(path, "rb") as f:
+            info = torch.compiler.load_cache_artifacts(f.read())
+    except Exception as e:   # a foreign torch version, a truncated file: compile from scratch
+        info, why = None, f"{type(e).__name__}: {e}"
+    else:
+        why = "unreadable: torch's warning above says why"
+    if info is None:
+        print(f"compile cache {path} not used ({why})")
+        return False
+    print(f"compile cache {path} loaded ({os.path.getsize(path) / 2**20:.1f} MiB)")
+    return True
+
+
+def save_compile_cache(path: str) -> bool:
+    """Write what this process compiled (and loaded) as one portable cache file, atomically, for
+    load_compile_cache on the next machine; True when there was something to write."""
+    if not path:
+        return False
+    try:
+        art = torch.compiler.save_cache_artifacts()
+    except Exception as e:
+        print(f"compile cache not written ({type(e).__name__}: {e})")
+        return False
+    if art is None:
+        return False
+
+    def write(tmp):
+        with open(tmp, "wb") as fh:
+            fh.write(art[0])
+    atomic_write(path, write)
+    print(f"compile cache {path} written ({len(art[0]) / 2**20:.1f} MiB)")
+    return True
+
+
 def field_sha256(f: dict) -> str:
     """Content checksum of member 0 of a field's u, v, w, p as stored: the initial state every
     candidate starts from, recorded in es_state.pt (a regenerated field need not be bit-identical)."""

@@ -4,11 +4,13 @@
 #   BENCH=1 BUDGET=430 bash benchmarks/device_pretrain.sh    # checkpoint in results/pretrain/$RUN
 #   EVAL=100 BUDGET=330 bash benchmarks/device_pretrain.sh    # then the actor evaluated on the mfu, 100 t.u.
 #   DEADLINE=$(( $(date +%s) + 500 )) bash benchmarks/device_pretrain.sh   # training ends by then (budget, hard stop)
+# CACHE (default runs/compile_cache.bin, carried to the machine): torch.compile's portable cache, read at the
+# start and returned when there is room among the 8 files, so that a fresh machine skips most of the compile.
 # On a machine that ran the previous chunk, runs/$RUN/buffer.pt continues the replay buffer exactly;
 # on a fresh one the run refills it (pretrain_marl.py logs that as a flush).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-RUN=${RUN:-mfu_marl}; BUDGET=${BUDGET:-470}; KEEP=results/pretrain/$RUN; PRESET=${PRESET:-mfu}
+RUN=${RUN:-mfu_marl}; BUDGET=${BUDGET:-470}; CACHE=${CACHE:-runs/compile_cache.bin}; KEEP=results/pretrain/$RUN; PRESET=${PRESET:-mfu}
 OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN"
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 if [ ! -f "runs/$RUN/checkpoint.pt" ] && [ -f "$KEEP/checkpoint.pt" ]; then
@@ -17,14 +19,14 @@ fi
 if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset $PRESET"; fi
 [ -n "${BENCH:-}" ] && timeout "${BENCH_LIMIT:-150}" python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
 if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the training must have ended
-  LIMIT=$(( DEADLINE - $(date +%s) )); BUDGET=$(( LIMIT - 60 )); echo "training: budget $BUDGET s, hard stop $LIMIT s"
+  LIMIT=$(( DEADLINE - $(date +%s) )); BUDGET=$(( LIMIT - ${MARGIN:-60} )); echo "training: budget $BUDGET s, hard stop $LIMIT s"
 fi
 # LIMIT: a hard stop (s) below the call's own, so that whatever was written still gets copied
-train() { timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" ${EXTRA:-} "$@"; }
+train() { timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" --compile-cache "$CACHE" ${EXTRA:-} "$@"; }
 train > "$OUT/train.log" 2>&1; rc=$?
 # the compiled learner (--learner-compile, the CUDA default) failing to build: the rest of the time eager
 if [ $rc -ne 0 ] && [ $rc -ne 124 ] && grep -q -E "_dynamo|_inductor|BackendCompilerFailed" "$OUT/train.log"; then
-  [ -n "${DEADLINE:-}" ] && LIMIT=$(( DEADLINE - $(date +%s) )) && BUDGET=$(( LIMIT - 60 ))
+  [ -n "${DEADLINE:-}" ] && LIMIT=$(( DEADLINE - $(date +%s) )) && BUDGET=$(( LIMIT - ${MARGIN:-60} ))
   [ -f "runs/$RUN/checkpoint.pt" ] && ARGS="--resume"
   echo "the compiled learner failed (rc $rc): again with --no-learner-compile, budget $BUDGET s" | tee -a "$OUT/train.log"
   train --no-learner-compile >> "$OUT/train.log" 2>&1; rc=$?
@@ -42,6 +44,7 @@ if [ -n "${EVAL:-}" ]; then   # EVAL=T: the actor as it stands, evaluated on the
     --no-progress ${EVAL_EXTRA:-} > "$OUT/eval.log" 2>&1; echo "eval rc=$?"; tail -12 "$OUT/eval.log"
   cp "runs/$E/summary.json" "$OUT/eval_summary.json" 2>/dev/null
 fi
+[ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "$CACHE" "$OUT/compile_cache.bin" 2>/dev/null
 python - "$OUT/log.jsonl" <<'PY' 2>/dev/null
 import json, sys
 for l in open(sys.argv[1]):
