@@ -871,25 +871,25 @@ def test_cfl_max_flag_stops_a_run_at_its_threshold(tmp_path):
     assert S.TRIP_CFL_MAX > 1.8 and S.Config().cfl_max == 1.5
 
 
-def test_compile_cache_carries_compiled_kernels_to_a_fresh_process(tmp_path):
-    """save_compile_cache in one process, load_compile_cache in another with an empty inductor
-    cache: the compile is served from the file (an FX-graph cache hit), the way a fresh GPU machine
-    starts from a carried cache; a missing or corrupt file falls back to compiling."""
-    code = ("import sys, torch, solver as S\n"
-            "from torch._dynamo.utils import counters\n"
-            "loaded = S.load_compile_cache(sys.argv[1])\n"
-            "f = torch.compile(lambda x: torch.sin(x) * 2 + 1)\n"
-            "assert torch.allclose(f(torch.ones(4)), torch.sin(torch.ones(4)) * 2 + 1)\n"
-            "S.save_compile_cache(sys.argv[2])\n"
-            "print(loaded, counters['inductor']['fxgraph_cache_hit'])\n")
-    def run(load, save, cache_dir):
-        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / cache_dir), PYTHONPATH=ROOT)
-        out = subprocess.run([sys.executable, "-c", code, str(load), str(save)], env=env, capture_output=True,
-                             text=True, timeout=300)
-        assert out.returncode == 0, out.stderr[-2000:]
-        return out.stdout.split("\n")[-2]
+
+def test_compile_cache_carries_compiled_kernels_to_a_fresh_cache(tmp_path, monkeypatch):
+    """save_compile_cache after a compile, then, with the in-memory caches reset and an empty
+    inductor cache folder (a fresh machine), load_compile_cache: the same compile is served from
+    the file (an FX-graph cache hit); a missing or corrupt file is reported and falls back."""
+    from torch._dynamo.utils import counters
+    fn = lambda x: torch.sin(x) * 2 + 1   # noqa: E731
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "machine1"))
+    torch.compiler.reset()
+    assert torch.allclose(torch.compile(fn)(torch.ones(4)), fn(torch.ones(4)))
+    assert S.save_compile_cache(str(tmp_path / "cache.bin"))
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "machine2"))
+    torch.compiler.reset()
     (tmp_path / "bad.bin").write_bytes(b"not a cache")
-    assert run(tmp_path / "bad.bin", tmp_path / "a.bin", "ic1") == "False 0"   # corrupt: compiled anew
-    assert (tmp_path / "a.bin").stat().st_size > 0
-    assert run(tmp_path / "a.bin", tmp_path / "b.bin", "ic2") == "True 1"      # fresh process, cache hit
+    assert not S.load_compile_cache(str(tmp_path / "bad.bin"))
     assert not S.load_compile_cache(str(tmp_path / "missing.bin")) and not S.save_compile_cache("")
+    assert S.load_compile_cache(str(tmp_path / "cache.bin"))
+    assert any((tmp_path / "machine2" / "fxgraph").rglob("*"))   # the graph came from the file
+    counters.clear()
+    assert torch.allclose(torch.compile(fn)(torch.ones(4)), fn(torch.ones(4)))
+    assert counters["inductor"]["fxgraph_cache_hit"] == 1 and counters["inductor"]["fxgraph_cache_miss"] == 0
+    torch.compiler.reset()
