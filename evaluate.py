@@ -109,12 +109,15 @@ class Config:
                           "float32", choices=("auto", "float32", "float64"))
     threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
     eager: bool = S.option(False, "no torch.compile / CUDA graphs (debugging; much slower on GPU)")
+    compile_cache: str = S.option("", "file of compiled kernels (torch.compiler's portable cache), read at the start "
+                                  "and rewritten at the end: a fresh machine of the same GPU architecture and torch "
+                                  "skips most of the compile ('' = off)")
     compile: bool = S.option(False, "torch.compile the solver on the CPU as well (on CUDA it is on unless --eager): "
                              "mfu float32, 2 threads, 17.5 ms a flow-step against 101 eager (BENCHMARKS.md, CPU), after ~40 s of "
                              "compiling")
     resume: bool = S.option(False, "continue RUNS_DIR/NAME/checkpoint.pt with its saved settings (only --run-name, "
-                            "--runs-dir, --save-every, --stop-after, --save-fields, --progress, --device and --threads are "
-                            "taken from the command line)")
+                            "--runs-dir, --save-every, --stop-after, --save-fields, --compile-cache, --progress, --device and "
+                            "--threads are taken from the command line)")
     overwrite: bool = S.option(False, "start afresh in a run folder that holds a previous run (finished or not), "
                                "removing its files")
     save_every: int = S.option(200, "write RUNS_DIR/NAME/checkpoint.pt every this many actuations (0: only when "
@@ -168,7 +171,7 @@ class Config:
     snapshots: int = S.option(4, "instantaneous (w_w, u', w') planes stored per case, evenly spaced over its window")
 
 
-RESUME_OVERRIDES = ("run_name", "runs_dir", "resume", "overwrite", "save_every", "stop_after", "save_fields",
+RESUME_OVERRIDES = ("run_name", "runs_dir", "resume", "overwrite", "save_every", "stop_after", "save_fields", "compile_cache",
                     "progress", "device", "threads")
 # settings of checkpoints written before the flags were renamed: old name -> new name
 OLD_NAMES = dict(domain="preset", steps_per_action="steps_per_actuation", checkpoint_every="save_every",
@@ -763,12 +766,14 @@ def main(argv=None) -> int:
     if not cfg.run_name and not cfg.resume:
         cfg.run_name = f"eval__{cfg.preset}__{time.strftime('%Y%m%d-%H%M%S')}"
     made = S.new_dirs(os.path.join(cfg.runs_dir, cfg.run_name)) if cfg.run_name else []
+    S.load_compile_cache(cfg.compile_cache)
     try:
         return S.report_errors(lambda: run(cfg), EvalError, P.CheckpointError,
                                interrupted="interrupted: the last checkpoint.pt in the run folder continues with "
                                            "--resume (SIGTERM instead stops after the current interval and saves)")
     finally:
         S.discard_new_dirs(made)  # a run that failed before writing leaves no empty folder
+        S.save_compile_cache(cfg.compile_cache)
 
 
 # ----------------------------------------------------------------------------- the run, step by step

@@ -80,6 +80,9 @@ class Args:
                             "result; an error if there is none)")
     overwrite: bool = S.option(False, "start afresh in a run folder that holds a previous run, removing its files")
     allow_pickle: bool = S.option(False, "load checkpoints that need arbitrary unpickling (only for files you trust)")
+    compile_cache: str = S.option("", "file of compiled kernels (torch.compiler's portable cache), read at the start "
+                                  "and rewritten by rank 0 at the end: a fresh machine of the same GPU architecture "
+                                  "and torch skips most of the compile ('' = off)")
     # --- grid (0 / -1 keep the preset's) -------------------------------------------------------------
     nx: int = S.option(0, "override the preset's streamwise cells (0 keeps it)", type=num(int, lo=4, keep=0))
     ny: int = S.option(0, "override the preset's spanwise cells (0 keeps it)", type=num(int, lo=4, keep=0))
@@ -389,11 +392,14 @@ def next_command(a: Args, preset: str, cfg, init_path: str, out: str) -> str:
 # ----------------------------------------------------------------------------------
 def main(argv=None):
     a = parse_args(argv)
+    S.load_compile_cache(a.compile_cache)
     try:
         return S.report_errors(lambda: run(a, argv), ESError, P.CheckpointError,
                                interrupted="interrupted: es_state.pt in the run folder continues with --resume "
                                            "(the generation in progress is run again)")
     finally:
+        if os.environ.get("RANK", "0") == "0":   # one writer under torchrun
+            S.save_compile_cache(a.compile_cache)
         if dist.is_initialized():
             dist.destroy_process_group()
 

@@ -8,6 +8,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 RUN=${RUN:-es_paper}; KEEP=results/paper/es; GENS=${GENS:-2}; PRESET=${PRESET:-paper}
 POLICY=${POLICY:-policies/gru_marl_mfu.pt}; FIELD=runs/fields/paper_field.h5
+CACHE=${CACHE:-runs/compile_cache.bin}   # torch.compile's portable cache (carry it): a fresh machine compiles less
 OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN" runs/fields
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 if [ ! -f "$FIELD" ]; then
@@ -29,10 +30,11 @@ fi
 TOTAL=$(( DONE + GENS )); [ "$TOTAL" -gt "${MAX_GENS:-8}" ] && TOTAL=${MAX_GENS:-8}
 echo "generations done: $DONE; running to $TOTAL"
 timeout -s INT "${LIMIT:-540}" python refine_es.py --preset "$PRESET" --init "$FIELD" --warm-start "$POLICY" \
-  --run-name "$RUN" --generations "$TOTAL" $ARGS ${EXTRA:-} > "$OUT/es.log" 2>&1; rc=$?
+  --run-name "$RUN" --generations "$TOTAL" --compile-cache "$CACHE" $ARGS ${EXTRA:-} > "$OUT/es.log" 2>&1; rc=$?
 tr '\r' '\n' < "$OUT/es.log" | grep -v -E "it/s|s/it|act/s" | tail -25
 for f in es_state.pt es_log.jsonl es_summary.json es_curve.png policy_deployed.pt policy_mean.pt; do
   cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
 done
+[ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "$CACHE" "$OUT/compile_cache.bin" 2>/dev/null
 ls -la "$OUT"
 exit $rc

@@ -41,7 +41,7 @@ if [ -n "${EVAL:-}" ]; then   # EVAL=T: the actor as it stands, evaluated on the
   E=eval_${PRESET}_$RUN; T=$EVAL; INIT=${EVAL_INIT:-data/mfu_bank.h5}; [ -f "$INIT" ] || INIT=runs/$RUN/bank.h5
   timeout "${EVAL_LIMIT:-150}" python evaluate.py --preset "$PRESET" --init "$INIT" --gru-marl "runs/$RUN/policy.pt" \
     --cases noctrl,opposition,gru_marl --window-learnt "$T" --window-baseline "$T" --run-name "$E" --overwrite \
-    --no-progress ${EVAL_EXTRA:-} > "$OUT/eval.log" 2>&1; echo "eval rc=$?"; tail -12 "$OUT/eval.log"
+    --no-progress --compile-cache "$CACHE" ${EVAL_EXTRA:-} > "$OUT/eval.log" 2>&1; echo "eval rc=$?"; tail -12 "$OUT/eval.log"
   cp "runs/$E/summary.json" "$OUT/eval_summary.json" 2>/dev/null
 fi
 [ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "$CACHE" "$OUT/compile_cache.bin" 2>/dev/null
