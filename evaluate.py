@@ -109,9 +109,7 @@ class Config:
                           "float32", choices=("auto", "float32", "float64"))
     threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
     eager: bool = S.option(False, "no torch.compile / CUDA graphs (debugging; much slower on GPU)")
-    compile_cache: str = S.option("", "file of compiled kernels (torch.compiler's portable cache), read at the start "
-                                  "and rewritten at the end: a fresh machine of the same GPU architecture and torch "
-                                  "skips most of the compile ('' = off)")
+    compile_cache: str = S.option("", S.COMPILE_CACHE_HELP)
     compile: bool = S.option(False, "torch.compile the solver on the CPU as well (on CUDA it is on unless --eager): "
                              "mfu float32, 2 threads, 17.5 ms a flow-step against 101 eager (BENCHMARKS.md, CPU), after ~40 s of "
                              "compiling")

@@ -180,9 +180,7 @@ class Args:
     critic_pool: str = arg("flatten", "flatten (reference) or mean (shift-invariant)")
     learner_precision: str = arg("tf32", "learner matmuls: fp32 (exact) or tf32 (CUDA only, the solver untouched: "
                                          "switched on around the updates alone); CPU runs are fp32")
-    compile_cache: str = arg("", "file of compiled kernels (torch.compiler's portable cache), read at the start "
-                                 "and rewritten at the end: a run on a fresh machine of the same GPU "
-                                 "architecture and torch skips most of the compile ('' = off); per invocation")
+    compile_cache: str = arg("", S.COMPILE_CACHE_HELP + "; per invocation")
     learner_compile: bool = arg(True, "torch.compile the actors' per-actuation step and the critics inside the "
                                       "updates (CUDA only): it fuses the CNNs' norm, ReLU and pooling, which bound "
                                       "the update; equal to eager to round-off; set per invocation on --resume")

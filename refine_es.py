@@ -80,9 +80,7 @@ class Args:
                             "result; an error if there is none)")
     overwrite: bool = S.option(False, "start afresh in a run folder that holds a previous run, removing its files")
     allow_pickle: bool = S.option(False, "load checkpoints that need arbitrary unpickling (only for files you trust)")
-    compile_cache: str = S.option("", "file of compiled kernels (torch.compiler's portable cache), read at the start "
-                                  "and rewritten by rank 0 at the end: a fresh machine of the same GPU architecture "
-                                  "and torch skips most of the compile ('' = off)")
+    compile_cache: str = S.option("", S.COMPILE_CACHE_HELP + "; under torchrun rank 0 writes it")
     # --- grid (0 / -1 keep the preset's) -------------------------------------------------------------
     nx: int = S.option(0, "override the preset's streamwise cells (0 keeps it)", type=num(int, lo=4, keep=0))
     ny: int = S.option(0, "override the preset's spanwise cells (0 keeps it)", type=num(int, lo=4, keep=0))

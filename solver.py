@@ -1772,6 +1772,9 @@ def pick_device(name: str = "auto") -> torch.device:
 # held a core (50 demo steps, README); 1 is never far from the best there.
 THREADS_HELP = ("CPU torch threads (1 is the robust choice on a small shared machine: README); 0 = torch's "
                 "default, which follows OMP_NUM_THREADS, else the core count")
+COMPILE_CACHE_HELP = ("file of compiled kernels (torch.compiler's portable cache), read at the start and "
+                      "rewritten at the end: a run on a fresh machine of the same GPU architecture and torch "
+                      "skips most of the compile ('' = off)")
 
 
 def set_threads(n: int) -> None:
@@ -1967,6 +1970,7 @@ class RunArgs:
     poisson: str = option("auto", "z-direction Poisson solve: auto (sweep when compiled on the CPU, else eig), eig "
                           "(dense eigen-basis) or sweep (Thomas, compiled with the solver, else a loop over z)",
                           choices=("auto", "eig", "sweep"))
+    compile_cache: str = option("", COMPILE_CACHE_HELP)
     compile: bool = option(False, "torch.compile the stencils on the CPU as well (always on with CUDA); pays off "
                            "after a few hundred steps")
     flow_chunk: int = option(0, "flows per pass of the step's kernels, the batch stepped slab after slab; 0 = auto "
@@ -2041,10 +2045,12 @@ def initial_flow(a: RunArgs, cfg: Config, device, dtype) -> Channel:
 def main(argv=None):
     a = _parse(argv)
     made = new_dirs(os.path.join(a.runs_dir, a.run_name))
+    load_compile_cache(a.compile_cache)
     try:
         return _run(a)
     finally:
         discard_new_dirs(made)                          # only if still empty: a run that failed first
+        save_compile_cache(a.compile_cache)
 
 
 def _run(a: RunArgs) -> int:
