@@ -3,6 +3,7 @@
 #   BUDGET=470 bash benchmarks/device_pretrain.sh            # resumes runs/$RUN, else the committed
 #   BENCH=1 BUDGET=430 bash benchmarks/device_pretrain.sh    # checkpoint in results/pretrain/$RUN
 #   EVAL=100 BUDGET=330 bash benchmarks/device_pretrain.sh    # then the actor evaluated on the mfu, 100 t.u.
+#   OVERLAP=1 DEADLINE=... bash benchmarks/device_pretrain.sh  # then benchmarks/overlap_bench.py (~1.5 min)
 #   DEADLINE=$(( $(date +%s) + 500 )) bash benchmarks/device_pretrain.sh   # training ends by then (budget, hard stop)
 # CACHE (default runs/compile_cache.bin, carried to the machine): torch.compile's portable cache, read at the
 # start and returned when there is room among the 8 files, so that a fresh machine skips most of the compile.
@@ -43,6 +44,10 @@ if [ -n "${EVAL:-}" ]; then   # EVAL=T: the actor as it stands, evaluated on the
     --cases noctrl,opposition,gru_marl --window-learnt "$T" --window-baseline "$T" --run-name "$E" --overwrite \
     --no-progress --compile-cache "$CACHE" ${EVAL_EXTRA:-} > "$OUT/eval.log" 2>&1; echo "eval rc=$?"; tail -12 "$OUT/eval.log"
   cp "runs/$E/summary.json" "$OUT/eval_summary.json" 2>/dev/null
+fi
+if [ -n "${OVERLAP:-}" ]; then   # could the updates run beside the next actuation? (after the training: its cache)
+  timeout "${OVERLAP_LIMIT:-150}" python benchmarks/overlap_bench.py --compile-cache "$CACHE" --out "$OUT/overlap.json" \
+    2>&1 | tail -3; echo "overlap rc=$?"
 fi
 [ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "$CACHE" "$OUT/compile_cache.bin" 2>/dev/null
 python - "$OUT/log.jsonl" <<'PY' 2>/dev/null
