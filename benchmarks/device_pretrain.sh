@@ -3,7 +3,7 @@
 #   BUDGET=470 bash benchmarks/device_pretrain.sh            # resumes runs/$RUN, else the committed
 #   BENCH=1 BUDGET=430 bash benchmarks/device_pretrain.sh    # checkpoint in results/pretrain/$RUN
 #   EVAL=100 BUDGET=330 bash benchmarks/device_pretrain.sh    # then the actor evaluated on the mfu, 100 t.u.
-#   OVERLAP=1 DEADLINE=... bash benchmarks/device_pretrain.sh  # then benchmarks/overlap_bench.py (~1.5 min)
+#   OVERLAP=1 DEADLINE=... bash benchmarks/device_pretrain.sh  # then benchmarks/overlap_bench.py (~1.5 min; not with EVAL: 8 files)
 #   DEADLINE=$(( $(date +%s) + 500 )) bash benchmarks/device_pretrain.sh   # training ends by then (budget, hard stop)
 # CACHE (default runs/compile_cache.bin, carried to the machine): torch.compile's portable cache, read at the
 # start and returned when there is room among the 8 files, so that a fresh machine skips most of the compile.
