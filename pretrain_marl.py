@@ -72,6 +72,7 @@ Outputs in runs/NAME/: log.jsonl, training_curve.png, checkpoint.pt, buffer.pt, 
 policy.pt (the actor when the invocation ended, policy.load_policy format; meta 'final' says
 whether training was complete), policy_best.pt (best noise-free evaluation episode).
 """
+import contextlib
 import copy
 import dataclasses
 import json
@@ -114,7 +115,8 @@ class Args:
     threads: int = arg(1, S.THREADS_HELP)
     seed: int = arg(1, "seed of the networks, exploration noise, replay sampling and bank draws")
     resume: bool = arg(False, "continue runs/NAME/checkpoint.pt; its settings are kept except --episodes, "
-                              "--time-budget, --device, --threads, --learner-compile, --compile-cache")
+                              "--time-budget, --device, --threads, --learner-compile, --compile-cache, "
+                              "--overlap-updates")
     allow_pickle: bool = arg(False, "accept a checkpoint holding pickled Python objects (trusted files only)")
     time_budget: float = arg(0.0, "seconds this invocation may train (0 = no limit): it stops at the last episode "
                                   "boundary that fits, writes its checkpoint and exits 0; --resume goes on")
@@ -181,6 +183,11 @@ class Args:
     learner_precision: str = arg("tf32", "learner matmuls: fp32 (exact) or tf32 (CUDA only, the solver untouched: "
                                          "switched on around the updates alone); CPU runs are fp32")
     compile_cache: str = arg("", S.COMPILE_CACHE_HELP + "; per invocation")
+    overlap_updates: str = arg("off", "off: each batch actuation's gradient steps run after it, before the next "
+                                      "(the reference's order); lag: the environments act with a copy of the actor "
+                                      "taken before the previous actuation's steps (a lag of one actuation), which "
+                                      "lets streams run those steps on a second CUDA stream beside the next "
+                                      "actuation (on the CPU streams = lag); per invocation")
     learner_compile: bool = arg(True, "torch.compile the actors' per-actuation step and the critics inside the "
                                       "updates (CUDA only): it fuses the CNNs' norm, ReLU and pooling, which bound "
                                       "the update; equal to eager to round-off; set per invocation on --resume")
@@ -283,6 +290,7 @@ def resolve(args, device):
     if not (0 <= args.gamma < 1 and args.tau <= 1):
         raise ConfigError(f"need 0 <= gamma < 1 and 0 < tau <= 1 (got {args.gamma}, {args.tau})")
     for k, options in dict(reward=("drag", "net_saving"), dtype=("float32", "float64"), reward_at=("end", "mean"),
+                           overlap_updates=("off", "lag", "streams"),
                            critic_pool=("flatten", "mean"), learner_precision=("fp32", "tf32")).items():
         if getattr(args, k) not in options:
             raise ConfigError(f"--{k.replace('_', '-')} {getattr(args, k)!r}: choose {' or '.join(options)}")
@@ -740,6 +748,27 @@ def measure_dpdx0(flow, bank, rng, args):
     return dpdx0
 
 
+def earned_updates(learner, buffer, state, args, infos, side=None, ev=None):
+    """--overlap-updates lag/streams: the gradient steps earned so far (state['credit']), their
+    windows sampled from the buffer first, then the steps. With a side CUDA stream they run there,
+    after the last push (ev['pushed']), beside what the main stream does next; ev['sampled'] says
+    when the buffer may be written again, ev['done'] when the actor is final."""
+    with torch.cuda.stream(side) if side is not None else contextlib.nullcontext():
+        if side is not None and ev.get("pushed") is not None:
+            side.wait_event(ev["pushed"])
+        batches = []
+        while state["credit"] >= 1:
+            batches.append(buffer.sample(args.batch_size))
+            state["credit"] -= 1
+            state["updates"] += 1
+        if side is not None:
+            ev["sampled"] = side.record_event()
+        with learner.precision():
+            infos.extend(learner.update(b) for b in batches)
+        if side is not None:
+            ev["done"] = side.record_event()
+
+
 def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None, buffer=None, state=None,
                 bar=None):
     """One episode of every flow. With a learner: exploration (uniform random actions for the first
@@ -756,8 +785,21 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
     dr_sum, ns_sum, ret, n_ok, infos = torch.zeros(B), torch.zeros(B), torch.zeros(B), torch.zeros(B), []
     t_env = t_upd = 0.0
     n_random = 0
+    lag = learner is not None and args.overlap_updates != "off"
+    side = torch.cuda.Stream(uw.device) if lag and args.overlap_updates == "streams" and uw.is_cuda else None
+    main, ev = (torch.cuda.current_stream(uw.device) if side is not None else None), {}
+    if lag:   # the environments act with their own copy of the actor, refreshed every actuation
+        ctrl.net = acting = copy.deepcopy(learner.actor).requires_grad_(False)
     for t in range(E):
         t0 = time.perf_counter()
+        if lag:
+            if ev.get("done") is not None:
+                main.wait_event(ev["done"])
+            with torch.no_grad():
+                for p, q in zip(acting.parameters(), learner.actor.parameters()):
+                    p.copy_(q)
+            if side is not None:   # the side stream's next steps start after the copy (and the last push)
+                ev["pushed"] = main.record_event()
         hidden = ctrl.hidden
         noise = override = None
         if learner is not None:
@@ -771,6 +813,11 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
         ww, a = ctrl.act(u_d, w_d, noise=noise, override=override)
         flow.set_wall_velocity(ww)
         flow.advance(args.steps_per_actuation)
+        if lag:   # the previous actuation's steps: beside this one with a side stream
+            t1 = time.perf_counter()
+            earned_updates(learner, buffer, state, args, infos, side, ev)
+            dt = time.perf_counter() - t1
+            t_upd, t0 = t_upd + dt, t0 + dt   # not the environments' time
         log = flow.pop_log()
         dr, ns = (x.cpu().float() for x in interval_metrics(log, dpdx0, flow.cfg.lz))
         if args.reward_at == "end":
@@ -796,18 +843,30 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
             t0 = time.perf_counter()
             state["env_actuations"] += B
             rec.record(t, hidden, a, r.to(uw.device), uw)
+            if ev.get("sampled") is not None:
+                main.wait_event(ev["sampled"])   # the side stream has read the slots a push overwrites
             for win in rec.ready(t + 1):
                 buffer.push(win)
+            if side is not None:
+                ev["pushed"] = main.record_event()
             if buffer.size * args.seq_len >= args.learning_starts:
                 state["credit"] += args.updates_per_env_actuation * B
-                with learner.precision():
-                    while state["credit"] >= 1:
-                        infos.append(learner.update(buffer.sample(args.batch_size)))
-                        state["credit"] -= 1
-                        state["updates"] += 1
+                if not lag:   # (lag: at the next actuation, earned_updates)
+                    with learner.precision():
+                        while state["credit"] >= 1:
+                            infos.append(learner.update(buffer.sample(args.batch_size)))
+                            state["credit"] -= 1
+                            state["updates"] += 1
             t_upd += time.perf_counter() - t0
         if bar is not None:
             bar.update(1)
+    if lag:   # the last actuation's steps: the episode ends with the actor they make
+        t0 = time.perf_counter()
+        earned_updates(learner, buffer, state, args, infos, side, ev)
+        if side is not None:
+            torch.cuda.synchronize(uw.device)
+        t_upd += time.perf_counter() - t0
+        ctrl.net = learner.actor
     n = n_ok.clamp(min=1)
     live = n_ok > 0
     out = dict(ret=float(ret[live].mean()) if live.any() else float("nan"),
@@ -1041,6 +1100,7 @@ def setup(argv):
             raise ConfigError(f"checkpoint settings do not fit this version of pretrain_marl.py ({e})") from None
         args.resume, args.device, args.threads, args.runs_dir = True, cli.device, cli.threads, cli.runs_dir
         args.learner_compile, args.compile_cache = cli.learner_compile, cli.compile_cache
+        args.overlap_updates = cli.overlap_updates
         args.time_budget = cli.time_budget
         args.run_name = cli.run_name   # a run folder copied under another name writes where it now is
         if cli.episodes is not None:
@@ -1144,6 +1204,7 @@ def train_entry(args, ep, state, m, noise, buffer, wall) -> dict:
     return dict(kind="train", episode=ep + 1, env_actuations=state["env_actuations"],
                 **{"return": m["ret"]}, dr=m["dr"], net_saving=m["net_saving"], noise=noise,
                 random_actuations=m["random"], updates=state["updates"], buffer=buffer.size,
+                overlap_updates=args.overlap_updates,
                 unstable=m["unstable"],
                 **{k: m[k] for k in ("critic_loss", "q", "actor_loss", "q_pi", "temporal", "spatial",
                                      "mean", "energy") if k in m},

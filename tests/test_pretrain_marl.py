@@ -225,6 +225,48 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert (tmp_path / "b" / "training_curve.png").stat().st_size > 0
 
 
+def test_overlapped_updates_lag_the_actor_and_resume_exactly(tmp_path):
+    """--overlap-updates streams (on the CPU its lag algorithm on one stream): the gradient steps of
+    off, each actuation's run at the next one while the environments act with the actor as it was
+    before them, so the trajectory differs; cut into invocations it equals the uninterrupted run."""
+    lag = ("--episodes", "2", "--overlap-updates", "streams", *COMMON)
+    a = run(tmp_path, "--run-name", "a", *lag)
+    b = run(tmp_path, "--run-name", "b", "--time-budget", "0.001", *lag)
+    r = resume(tmp_path, "b", "--overlap-updates", "streams")
+    off = run(tmp_path, "--run-name", "off", "--episodes", "2", *COMMON)
+    for p in (a, b, r, off):
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    la, lb, lo = (log_entries(tmp_path / n / "log.jsonl") for n in ("a", "b", "off"))
+    assert la == lb and la[0]["overlap_updates"] == "streams" and lo[0]["overlap_updates"] == "off"
+    train = [(x, y) for x, y in zip(la, lo) if x["kind"] == "train"]
+    assert [x["updates"] for x, _ in train] == [y["updates"] for _, y in train] and train[-1][0]["updates"] > 0
+    assert train[-1][0]["critic_loss"] != train[-1][1]["critic_loss"]   # not the same algorithm
+    pa, _ = P.load_policy(tmp_path / "a" / "policy.pt")
+    pb, _ = P.load_policy(tmp_path / "b" / "policy.pt")
+    assert all(torch.equal(x, y) for x, y in zip(pa.state_dict().values(), pb.state_dict().values()))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="a check of the CUDA streams: run it on a GPU")
+def test_streams_equal_lag_on_cuda(tmp_path):
+    """On a GPU: the side stream changes when the steps run, not what they compute. The lag algorithm
+    on one stream and on two (compiled solver and learner, as in production) give the same log to
+    round-off: a missing wait between the streams would show as a difference here."""
+    cuda = [a if a != "cpu" else "cuda" for a in TINY] + ["--episodes", "2", "--episode-actuations", "8", *COMMON]
+    logs = {}
+    for mode in ("lag", "streams"):
+        p = subprocess.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), *cuda, "--run-name", mode,
+                            "--overlap-updates", mode], capture_output=True, text=True, cwd=tmp_path, timeout=600)
+        assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+        logs[mode] = log_entries(tmp_path / mode / "log.jsonl")
+    assert len(logs["lag"]) == len(logs["streams"]) and logs["lag"][-2]["updates"] > 0
+    for x, y in zip(logs["lag"], logs["streams"]):
+        for k, v in x.items():
+            if isinstance(v, float):
+                assert y[k] == pytest.approx(v, rel=1e-4, abs=1e-6), (k, x, y)
+            elif k != "overlap_updates":
+                assert y[k] == v, (k, x, y)
+
+
 def test_flush_schedule_makes_a_fresh_machine_resume_exact(tmp_path):
     """--buffer-flush-every 2: a run resumed at episode 2 without buffer.pt (a fresh machine) equals
     the uninterrupted run with the same flushes; resumed off the schedule, the refill is logged."""
