@@ -4,6 +4,7 @@
 #   BENCH=1 BUDGET=430 bash benchmarks/device_pretrain.sh    # checkpoint in results/pretrain/$RUN
 #   EVAL=100 BUDGET=330 bash benchmarks/device_pretrain.sh    # then the actor evaluated on the mfu, 100 t.u.
 #   OVERLAP=1 DEADLINE=... bash benchmarks/device_pretrain.sh  # then benchmarks/overlap_bench.py (~1.5 min; not with EVAL: 8 files)
+#   STREAMS_CHECK=1 ...   # first the CUDA test that --overlap-updates streams computes what lag does
 #   DEADLINE=$(( $(date +%s) + 500 )) bash benchmarks/device_pretrain.sh   # training ends by then (budget, hard stop)
 # CACHE (default runs/compile_cache.bin, carried to the machine): torch.compile's portable cache, read at the
 # start and returned when there is room among the 8 files, so that a fresh machine skips most of the compile.
@@ -19,6 +20,8 @@ if [ ! -f "runs/$RUN/checkpoint.pt" ] && [ -f "$KEEP/checkpoint.pt" ]; then
 fi
 if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset $PRESET"; fi
 [ -n "${BENCH:-}" ] && timeout "${BENCH_LIMIT:-150}" python benchmarks/learner_bench.py --out "$OUT/learner_bench.json"
+[ -n "${STREAMS_CHECK:-}" ] && timeout 300 python -m pytest -q -x tests/test_pretrain_marl.py -k streams_equal_lag_on_cuda \
+  2>&1 | tail -4
 if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the training must have ended
   LIMIT=$(( DEADLINE - $(date +%s) )); BUDGET=$(( LIMIT - ${MARGIN:-60} )); echo "training: budget $BUDGET s, hard stop $LIMIT s"
 fi
