@@ -17,6 +17,8 @@ done
 # the console log without the progress bars
 [ -f "$SRC/train.log" ] && tr '\r' '\n' < "$SRC/train.log" | grep -v -E "^(marl|spin-up|noctrl):" | grep -v '^\s*$' > "$KEEP/train.log"
 [ -f "$SRC/eval.log" ] && tr '\r' '\n' < "$SRC/eval.log" | grep -v '^\s*$' | tail -40 > "$KEEP/eval.log"
+# benchmarks/overlap_bench.py's timings (OVERLAP=1), raw output behind BENCHMARKS.md
+[ -f "$SRC/overlap.json" ] && mkdir -p results/bench && install -m 644 "$SRC/overlap.json" results/bench/overlap.json
 # the compile cache stays out of git: carried to the next machine from runs/ (carry runs/compile_cache.bin)
 [ -f "$SRC/compile_cache.bin" ] && mkdir -p runs && install -m 644 "$SRC/compile_cache.bin" runs/compile_cache.bin
 ls -la "$KEEP"
