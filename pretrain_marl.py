@@ -751,11 +751,12 @@ def measure_dpdx0(flow, bank, rng, args):
 def earned_updates(learner, buffer, state, args, infos, side=None, ev=None):
     """--overlap-updates lag/streams: the gradient steps earned so far (state['credit']), their
     windows sampled from the buffer first, then the steps. With a side CUDA stream they run there,
-    after the last push (ev['pushed']), beside what the main stream does next; ev['sampled'] says
-    when the buffer may be written again, ev['done'] when the actor is final."""
+    after ev['ready'] (the acting copy, which follows the last push), beside what the main stream
+    does next; ev['sampled'] says when the buffer may be written again, ev['done'] when the actor
+    is final."""
     with torch.cuda.stream(side) if side is not None else contextlib.nullcontext():
-        if side is not None and ev.get("pushed") is not None:
-            side.wait_event(ev["pushed"])
+        if side is not None and ev.get("ready") is not None:
+            side.wait_event(ev["ready"])
         batches = []
         while state["credit"] >= 1:
             batches.append(buffer.sample(args.batch_size))
@@ -799,7 +800,7 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
                 for p, q in zip(acting.parameters(), learner.actor.parameters()):
                     p.copy_(q)
             if side is not None:   # the side stream's next steps start after the copy (and the last push)
-                ev["pushed"] = main.record_event()
+                ev["ready"] = main.record_event()
         hidden = ctrl.hidden
         noise = override = None
         if learner is not None:
@@ -847,8 +848,6 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
                 main.wait_event(ev["sampled"])   # the side stream has read the slots a push overwrites
             for win in rec.ready(t + 1):
                 buffer.push(win)
-            if side is not None:
-                ev["pushed"] = main.record_event()
             if buffer.size * args.seq_len >= args.learning_starts:
                 state["credit"] += args.updates_per_env_actuation * B
                 if not lag:   # (lag: at the next actuation, earned_updates)
@@ -862,6 +861,8 @@ def run_episode(flow, ctrl, bank, rng, args, dpdx0, noise_std=None, learner=None
             bar.update(1)
     if lag:   # the last actuation's steps: the episode ends with the actor they make
         t0 = time.perf_counter()
+        if side is not None:
+            ev["ready"] = main.record_event()   # after the last push
         earned_updates(learner, buffer, state, args, infos, side, ev)
         if side is not None:
             torch.cuda.synchronize(uw.device)
@@ -1309,7 +1310,6 @@ def train(args, cfg, device, ckpt):
     print(f"run {run_dir}: preset {args.preset}, grid {cfg.nx}x{cfg.ny}x{cfg.nz}, {cfg.ny // 4}x{cfg.nx // 4} "
           f"patches, {B} envs, device {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
 
-    S.load_compile_cache(args.compile_cache)
     flow, bank, bpath, compile_s = set_up_envs(args, cfg, device, dtype)
 
     # --- learner, buffer, controller; state that a checkpoint carries ---
@@ -1358,7 +1358,6 @@ def train(args, cfg, device, ckpt):
                ev["net_saving"] if ev else None, not stopped, stage)
     summary = write_summary(args, cfg, device, state, ev, stopped, state["dpdx0"], bpath, sha, train_wall,
                             setup_s, compile_s, run_dir)
-    S.save_compile_cache(args.compile_cache)
     speed = (f"{summary['env_steps_per_s']:.0f} env-steps/s = {summary['actuations_per_s']:.1f} env-actuations/s "
              f"overall ({summary['env_only_steps_per_s']:.0f} env-steps/s in the solver + policy alone), "
              f"{summary['ms_per_update']:.1f} ms per update")
@@ -1375,7 +1374,15 @@ def train(args, cfg, device, ckpt):
 def main(argv=None):
     global T_START
     T_START = time.perf_counter()   # --time-budget counts the whole invocation: set-up and compilation too
-    return S.report_errors(lambda: train(*setup(argv)), ConfigError, P.CheckpointError,
+
+    def run():
+        args, cfg, device, ckpt = setup(argv)
+        S.load_compile_cache(args.compile_cache)
+        try:
+            return train(args, cfg, device, ckpt)
+        finally:   # after an interrupt too: what was compiled is kept
+            S.save_compile_cache(args.compile_cache)
+    return S.report_errors(run, ConfigError, P.CheckpointError,
                            interrupted="interrupted: the last checkpoint.pt in the run folder (saved at an episode's "
                                        "end) continues with --resume")
 

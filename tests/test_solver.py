@@ -871,7 +871,6 @@ def test_cfl_max_flag_stops_a_run_at_its_threshold(tmp_path):
     assert S.TRIP_CFL_MAX > 1.8 and S.Config().cfl_max == 1.5
 
 
-
 def test_compile_cache_carries_compiled_kernels_to_a_fresh_cache(tmp_path, monkeypatch):
     """save_compile_cache after a compile, then, with the in-memory caches reset and an empty
     inductor cache folder (a fresh machine), load_compile_cache: the same compile is served from
