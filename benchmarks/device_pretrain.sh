@@ -27,6 +27,17 @@ if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the trainin
 fi
 # LIMIT: a hard stop (s) below the call's own, so that whatever was written still gets copied
 train() { timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" --compile-cache "$CACHE" ${EXTRA:-} "$@"; }
+# each episode's checkpoint (its history holds the log) copied to $OUT as it is written: a call cut
+# short by the device's own limit still brings back the last finished episode
+snapshot() {
+  local last="" m
+  while sleep 5; do
+    m=$(stat -c %Y "runs/$RUN/checkpoint.pt" 2>/dev/null) || continue
+    [ "$m" = "$last" ] && continue
+    sleep 1; cp "runs/$RUN/checkpoint.pt" "$OUT/checkpoint.pt.part" && mv "$OUT/checkpoint.pt.part" "$OUT/checkpoint.pt" && last=$m
+  done
+}
+snapshot & SNAP=$!
 train > "$OUT/train.log" 2>&1; rc=$?
 # the compiled learner (--learner-compile, the CUDA default) failing to build: the rest of the time eager
 if [ $rc -ne 0 ] && [ $rc -ne 124 ] && grep -q -E "_dynamo|_inductor|BackendCompilerFailed" "$OUT/train.log"; then
@@ -35,6 +46,7 @@ if [ $rc -ne 0 ] && [ $rc -ne 124 ] && grep -q -E "_dynamo|_inductor|BackendComp
   echo "the compiled learner failed (rc $rc): again with --no-learner-compile, budget $BUDGET s" | tee -a "$OUT/train.log"
   train --no-learner-compile >> "$OUT/train.log" 2>&1; rc=$?
 fi
+kill "$SNAP" 2>/dev/null; wait "$SNAP" 2>/dev/null; rm -f "$OUT/checkpoint.pt.part"
 tr '\r' '\n' < "$OUT/train.log" | grep -v -E "^(marl|spin-up):" | tail -30
 # a bank spun up by the run (no data/mfu_bank.h5) comes back first: a resume needs the same one
 [ -f "$OUT/mfu_bank.h5" ] || [ -f data/mfu_bank.h5 ] || cp "runs/$RUN/bank.h5" "$OUT/mfu_bank.h5" 2>/dev/null

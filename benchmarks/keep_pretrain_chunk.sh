@@ -5,12 +5,19 @@
 set -euo pipefail
 SRC=${1:?usage: keep_pretrain_chunk.sh FOLDER [RUN]}; RUN=${2:-mfu_marl}; KEEP=results/pretrain/$RUN
 [ -f "$SRC/checkpoint.pt" ] || { echo "keep_pretrain_chunk.sh: error: no checkpoint.pt in $SRC" >&2; exit 2; }
-python - "$SRC/checkpoint.pt" <<'PY'
-import sys, torch
-c = torch.load(sys.argv[1], map_location="cpu", weights_only=True)   # data, not code: refuse anything else
-print(f"checkpoint: episode {c['state']['episode']}, {c['state']['env_actuations']:,} env-actuations")
-PY
 mkdir -p "$KEEP"
+python - "$SRC" "$KEEP" <<'PY'
+import json, os, sys, torch
+src, keep = sys.argv[1:]
+c = torch.load(os.path.join(src, "checkpoint.pt"), map_location="cpu", weights_only=True)   # data, not code
+print(f"checkpoint: episode {c['state']['episode']}, {c['state']['env_actuations']:,} env-actuations")
+if not os.path.exists(os.path.join(src, "summary.json")):
+    # a call cut short: only the per-episode snapshot came back; the log is the checkpoint's history
+    with open(os.path.join(keep, "log.jsonl"), "w") as f:
+        f.writelines(json.dumps(h) + "\n" for h in c["state"]["history"])
+    print("keep_pretrain_chunk.sh: no summary.json (the call was cut short): log.jsonl written from the "
+          "checkpoint; summary.json, policy.pt and the curve stay those of the last complete chunk")
+PY
 for f in checkpoint.pt log.jsonl summary.json training_curve.png policy.pt eval_summary.json learner_bench.json; do
   [ -f "$SRC/$f" ] && install -m 644 "$SRC/$f" "$KEEP/$f"   # writable copies of read-only returns
 done
