@@ -13,6 +13,7 @@ import torch
 
 import policy as P
 import pretrain_marl as pm
+from side_by_side import side_by_side
 
 SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrain_marl.py")
 TINY = ["--preset", "demo", "--solver", "nx=16,ny=16,nz=24,det_index=6", "--device", "cpu",
@@ -199,11 +200,34 @@ def resume(tmp_path, name, *extra):
 COMMON = ("--save-every", "1", "--eval-every", "2", "--noise-decay-actuations", "24", "--random-actuations", "2")
 
 
-def test_resume_equals_uninterrupted(tmp_path):
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The uninterrupted 3-episode run with COMMON, started in the background when a test first asks
+    for it; calling the fixture's value waits for it and gives (its runs folder, its CompletedProcess).
+    Nothing before the end of an episode depends on --episodes (the noise decays over a fixed
+    --noise-decay-actuations), so its first two episodes are also the 2-episode run's."""
+    d = tmp_path_factory.mktemp("uninterrupted")
+    cmd = [sys.executable, SCRIPT, "--runs-dir", str(d), *TINY, "--run-name", "a", "--episodes", "3", *COMMON]
+    with open(d / "stdout", "w") as out, open(d / "stderr", "w") as err:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True, cwd=d)
+    done = []
+
+    def result():
+        if not done:
+            proc.wait(timeout=300)
+            done.append(subprocess.CompletedProcess(cmd, proc.returncode, (d / "stdout").read_text(),
+                                                    (d / "stderr").read_text()))
+        return d, done[0]
+
+    yield result
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def test_resume_equals_uninterrupted(tmp_path, uninterrupted):
     """Chunks cut by --time-budget (a budget too small for anything: one episode per invocation)
     continue the replay buffer from buffer.pt and give the uninterrupted run's log and policy."""
-    a = run(tmp_path, "--run-name", "a", "--episodes", "3", *COMMON)
-    assert a.returncode == 0, a.stderr[-2000:]
     b = run(tmp_path, "--run-name", "b", "--episodes", "3", "--time-budget", "0.001", *COMMON)
     assert b.returncode == 0 and "stopped by --time-budget" in b.stdout, b.stdout[-2000:] + b.stderr[-2000:]
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["complete"] is False
@@ -211,12 +235,14 @@ def test_resume_equals_uninterrupted(tmp_path):
         r = resume(tmp_path, "b", "--time-budget", "0.001")
         assert r.returncode == 0 and "its replay buffer from" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
     assert "done: eval DR" in r.stdout
-    la, lb = log_entries(tmp_path / "a" / "log.jsonl"), log_entries(tmp_path / "b" / "log.jsonl")
+    base, a = uninterrupted()
+    assert a.returncode == 0, a.stderr[-2000:]
+    la, lb = log_entries(base / "a" / "log.jsonl"), log_entries(tmp_path / "b" / "log.jsonl")
     assert [e["kind"] for e in la] == ["train", "train", "eval", "train", "eval"]
     assert la[0]["random_actuations"] == 2 and la[1]["random_actuations"] == 0
     assert la[-2]["updates"] > 0 and "critic_loss" in la[-2]
     assert la == lb
-    pa, _ = P.load_policy(tmp_path / "a" / "policy.pt")
+    pa, _ = P.load_policy(base / "a" / "policy.pt")
     pb, meta = P.load_policy(tmp_path / "b" / "policy.pt")
     assert all(torch.equal(x, y) for x, y in zip(pa.state_dict().values(), pb.state_dict().values()))
     assert meta["episodes"] == 3 and meta["grid"] == [16, 16] and "git_commit" in meta and meta["final"]
@@ -225,18 +251,20 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert (tmp_path / "b" / "training_curve.png").stat().st_size > 0
 
 
-def test_overlapped_updates_lag_the_actor_and_resume_exactly(tmp_path):
+def test_overlapped_updates_lag_the_actor_and_resume_exactly(tmp_path, uninterrupted):
     """--overlap-updates streams (on the CPU its lag algorithm on one stream): the gradient steps of
     off, each actuation's run at the next one while the environments act with the actor as it was
-    before them, so the trajectory differs; cut into invocations it equals the uninterrupted run."""
+    before them, so the trajectory differs; cut into invocations it equals the uninterrupted run.
+    (off: the first two episodes of the uninterrupted 3-episode run, the 2-episode run's.)"""
     lag = ("--episodes", "2", "--overlap-updates", "streams", *COMMON)
-    a = run(tmp_path, "--run-name", "a", *lag)
-    b = run(tmp_path, "--run-name", "b", "--time-budget", "0.001", *lag)
-    r = resume(tmp_path, "b", "--overlap-updates", "streams")
-    off = run(tmp_path, "--run-name", "off", "--episodes", "2", *COMMON)
+    chunked = lambda: (run(tmp_path, "--run-name", "b", "--time-budget", "0.001", *lag),   # noqa: E731
+                       resume(tmp_path, "b", "--overlap-updates", "streams"))
+    a, (b, r) = side_by_side(lambda: run(tmp_path, "--run-name", "a", *lag), chunked)
+    base, off = uninterrupted()
     for p in (a, b, r, off):
         assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
-    la, lb, lo = (log_entries(tmp_path / n / "log.jsonl") for n in ("a", "b", "off"))
+    la, lb, lo = (log_entries(d / n / "log.jsonl") for d, n in ((tmp_path, "a"), (tmp_path, "b"), (base, "a")))
+    assert [e["kind"] for e in la] == ["train", "train", "eval"] and len(lo) > len(la)
     assert la == lb and la[0]["overlap_updates"] == "streams" and lo[0]["overlap_updates"] == "off"
     train = [(x, y) for x, y in zip(la, lo) if x["kind"] == "train"]
     assert [x["updates"] for x, _ in train] == [y["updates"] for _, y in train] and train[-1][0]["updates"] > 0
@@ -271,25 +299,30 @@ def test_flush_schedule_makes_a_fresh_machine_resume_exact(tmp_path):
     """--buffer-flush-every 2: a run resumed at episode 2 without buffer.pt (a fresh machine) equals
     the uninterrupted run with the same flushes; resumed off the schedule, the refill is logged."""
     flush = ("--buffer-flush-every", "2", "--episodes", "4", *COMMON)
-    a = run(tmp_path, "--run-name", "a", *flush)
+
+    def on_schedule():     # resumed at episode 2 (a flush boundary) on a fresh machine
+        b = run(tmp_path, "--run-name", "b", "--time-budget", "0.001", *flush)
+        assert b.returncode == 0, b.stderr[-2000:]
+        r = resume(tmp_path, "b", "--time-budget", "0.001")    # episode 2, buffer kept
+        assert r.returncode == 0, r.stderr[-2000:]
+        os.remove(tmp_path / "b" / "buffer.pt")                  # a fresh machine
+        return resume(tmp_path, "b")
+
+    def off_schedule():    # resumed at episode 1 on a fresh machine
+        c = run(tmp_path, "--run-name", "c", "--time-budget", "0.001", *flush)
+        assert c.returncode == 0, c.stderr[-2000:]
+        os.remove(tmp_path / "c" / "buffer.pt")
+        return resume(tmp_path, "c", "--time-budget", "0.001")
+
+    a, rb, rc = side_by_side(lambda: run(tmp_path, "--run-name", "a", *flush), on_schedule, off_schedule)
     assert a.returncode == 0, a.stderr[-2000:]
     la = log_entries(tmp_path / "a" / "log.jsonl")
     assert [e["kind"] for e in la] == ["train", "train", "eval", "flush", "train", "train", "eval"]  # the final eval stands for the 4th
     after = next(e for e in la if e["kind"] == "train" and e["episode"] == 3)
     assert after["buffer"] < la[1]["buffer"] + 2   # emptied, then one episode's windows
-    b = run(tmp_path, "--run-name", "b", "--time-budget", "0.001", *flush)
-    assert b.returncode == 0, b.stderr[-2000:]
-    r = resume(tmp_path, "b", "--time-budget", "0.001")    # episode 2, buffer kept
-    assert r.returncode == 0, r.stderr[-2000:]
-    os.remove(tmp_path / "b" / "buffer.pt")                  # a fresh machine
-    r = resume(tmp_path, "b")
-    assert r.returncode == 0 and "at a flush boundary" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    assert rb.returncode == 0 and "at a flush boundary" in rb.stdout, rb.stdout[-2000:] + rb.stderr[-2000:]
     assert log_entries(tmp_path / "b" / "log.jsonl") == la
-    c = run(tmp_path, "--run-name", "c", "--time-budget", "0.001", *flush)
-    assert c.returncode == 0, c.stderr[-2000:]
-    os.remove(tmp_path / "c" / "buffer.pt")
-    r = resume(tmp_path, "c", "--time-budget", "0.001")
-    assert r.returncode == 0 and "refilled from here" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    assert rc.returncode == 0 and "refilled from here" in rc.stdout, rc.stdout[-2000:] + rc.stderr[-2000:]
     lc = log_entries(tmp_path / "c" / "log.jsonl")
     assert lc[1] == dict(kind="flush", episode=1, reason="resumed without buffer", env_actuations=8)
     assert lc[2]["buffer"] < la[1]["buffer"]

@@ -11,6 +11,7 @@ import torch
 
 import refine_es as R
 import solver as S
+from side_by_side import side_by_side
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": ROOT, "MPLBACKEND": "Agg"}
@@ -88,7 +89,26 @@ def final_mean(d, name):
 
 def test_outputs_and_resume_after_kill_equals_uninterrupted(tiny_field):
     d = tiny_field
-    run(es_cmd(d, "full", gens=3), d)
+
+    def killed():
+        # kill during generation 2, then resume
+        p = subprocess.Popen(es_cmd(d, "killed", "--steps-per-actuation", "40", gens=3), cwd=d, env=ENV,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        state = d / "runs" / "killed" / "es_state.pt"
+        t0 = time.time()
+        while not state.is_file() and time.time() - t0 < 300:
+            time.sleep(0.2)
+        time.sleep(0.5)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        assert torch.load(state, weights_only=True)["generation"] < 3
+        run(es_cmd(d, "killed", "--steps-per-actuation", "40", "--resume", gens=3), d)
+
+    def full_then_straight():
+        run(es_cmd(d, "full", gens=3), d)
+        run(es_cmd(d, "straight", "--steps-per-actuation", "40", gens=3), d)
+
+    side_by_side(killed, full_then_straight)
     out = d / "runs" / "full"
     for f in ("es_log.jsonl", "es_summary.json", "es_curve.png", "policy_mean.pt", "policy_deployed.pt",
               "policy_best.pt", "es_state.pt"):
@@ -96,19 +116,6 @@ def test_outputs_and_resume_after_kill_equals_uninterrupted(tiny_field):
     lines = [json.loads(x) for x in open(out / "es_log.jsonl")]
     assert len(lines) == 12 and {"fitness", "dr", "pen_t", "pen_s", "pen_0", "pen_e", "penalty",
                                  "net_saving", "wall_power", "guard"} <= set(lines[0])
-    # kill during generation 2, then resume
-    p = subprocess.Popen(es_cmd(d, "killed", "--steps-per-actuation", "40", gens=3), cwd=d, env=ENV,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    state = d / "runs" / "killed" / "es_state.pt"
-    t0 = time.time()
-    while not state.is_file() and time.time() - t0 < 300:
-        time.sleep(0.2)
-    time.sleep(0.5)
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    assert torch.load(state, weights_only=True)["generation"] < 3
-    run(es_cmd(d, "killed", "--steps-per-actuation", "40", "--resume", gens=3), d)
-    run(es_cmd(d, "straight", "--steps-per-actuation", "40", gens=3), d)
     assert torch.equal(final_mean(d, "killed"), final_mean(d, "straight"))
     a = [json.loads(x) for x in open(d / "runs" / "killed" / "es_log.jsonl")]
     b = [json.loads(x) for x in open(d / "runs" / "straight" / "es_log.jsonl")]
@@ -118,9 +125,9 @@ def test_outputs_and_resume_after_kill_equals_uninterrupted(tiny_field):
 def test_two_process_gloo_equals_one_process(tiny_field):
     d = tiny_field
     # float64: a rank's batch of 2 and one batch of 4 then agree to round-off
-    run(es_cmd(d, "one", "--dtype", "float64"), d)
-    run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29577",
-         *es_cmd(d, "two", "--dtype", "float64")[1:]], d)
+    side_by_side(lambda: run(es_cmd(d, "one", "--dtype", "float64"), d),
+                 lambda: run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                              "--master_port", "29577", *es_cmd(d, "two", "--dtype", "float64")[1:]], d))
     assert torch.allclose(final_mean(d, "one"), final_mean(d, "two"), atol=1e-9, rtol=0)
     f1 = [json.loads(x)["fitness"] for x in open(d / "runs" / "one" / "es_log.jsonl")]
     f2 = [json.loads(x)["fitness"] for x in open(d / "runs" / "two" / "es_log.jsonl")]

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import solver as S
+from side_by_side import side_by_side
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 F64 = torch.float64
@@ -260,11 +261,17 @@ def test_batch_member_equals_single_run():
 def test_flow_chunk_slabs_equal_the_whole_batch(cn, comp, big):
     """Stepping the batch in slabs of flow_chunk flows (3 = 2 + 1 and 1 + 1 + 1) computes the
     vectorised batch's flow and scalars, with the RHS returned or (big) written in place; also
-    through the compiled passes (the slabs are views at storage offsets, as on CUDA)."""
+    through the compiled passes (the slabs are views at storage offsets, as on CUDA). Compiled, the
+    slabs are held against the eager vectorised batch with the same z-solves: a compiled one would
+    add a third set of kernels (for 3 flows) to the slabs' two, the most expensive part of the suite,
+    and compiled = eager is test_compiled_path_equals_eager's (dt and nz are those of the other
+    compiled tests, whose kernels the slabs of one flow share)."""
+    poisson = S.choose_z_solves(small(cn_solve=cn), "cpu", F64, comp)[1]   # the compiled choice, for all
     out = []
     for chunk in (3, 2, 1):
-        f = random_flow(small(cn_solve=cn, flow_chunk=chunk, compile=comp), batch=3, seed=6, big=big)
-        assert f.chunk == chunk and f.rhs_in_place == big
+        cfg = small(dt=0.0085, cn_solve=cn, poisson=poisson, flow_chunk=chunk, compile=comp and chunk < 3)
+        f = random_flow(cfg, batch=3, seed=6, big=big)
+        assert f.chunk == chunk and f.rhs_in_place == big and f.use_compile == (comp and chunk < 3)
         f.set_wall_velocity(random_wall(f.cfg, batch=3))
         f.advance(4)
         out.append([getattr(f, k).clone() for k in "uvwp"] + [f.pop_log()["dpdx"], f._ub.clone()])
@@ -313,10 +320,11 @@ def test_solver_sets_small_cublas_workspaces_unless_the_user_did():
     on the GPU), and leaves a value the user set alone."""
     code = "import os, solver; print(os.environ['CUBLAS_WORKSPACE_CONFIG'])"
     env = {k: v for k, v in os.environ.items() if k != "CUBLAS_WORKSPACE_CONFIG"}
-    for preset, want in ((None, ":16:8"), (":4096:8", ":4096:8")):
-        e = env if preset is None else {**env, "CUBLAS_WORKSPACE_CONFIG": preset}
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=e,
-                             cwd=ROOT, timeout=120)
+    presets = ((None, ":16:8"), (":4096:8", ":4096:8"))
+    outs = side_by_side(*(lambda e=(env if preset is None else {**env, "CUBLAS_WORKSPACE_CONFIG": preset}):
+                          subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=e,
+                                         cwd=ROOT, timeout=120) for preset, _ in presets))
+    for out, (_, want) in zip(outs, presets):
         assert out.returncode == 0, out.stderr
         assert out.stdout.strip() == want
 
@@ -521,12 +529,16 @@ def test_cli_resume_equals_uninterrupted(tmp_path):
             "--dtype", "float64", "--stats-from", "0.1", "--save-every", "0.085"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     base += ["--runs-dir", str(tmp_path)]
-    r = subprocess.run(base + ["--time", "0.34", "--run-name", "a"], capture_output=True, text=True, env=env)
+
+    def chunked():
+        for t, extra in (("0.17", []), ("0.34", ["--resume"])):
+            r = subprocess.run(base + ["--time", t, "--run-name", "b", *extra], capture_output=True,
+                               text=True, env=env)
+            assert r.returncode == 0, r.stderr
+
+    r, _ = side_by_side(lambda: subprocess.run(base + ["--time", "0.34", "--run-name", "a"], capture_output=True,
+                                               text=True, env=env), chunked)
     assert r.returncode == 0, r.stderr
-    for t, extra in (("0.17", []), ("0.34", ["--resume"])):
-        r = subprocess.run(base + ["--time", t, "--run-name", "b", *extra], capture_output=True,
-                           text=True, env=env)
-        assert r.returncode == 0, r.stderr
     sa, sb = (json.load(open(tmp_path / d / "summary.json")) for d in "ab")
     assert sa["steps"] == sb["steps"] == 40 and sa["stats_samples"] == sb["stats_samples"] > 0
     assert sa["dpdx_mean"] == sb["dpdx_mean"]
@@ -577,7 +589,7 @@ def test_compiled_path_equals_eager(cn, poisson):
     and sweep Poisson of compiled CPU runs, the unrolled Thomas sweeps, or the dense CN GEMM
     writing into the state + eig Poisson: the compiled CUDA defaults), compiled here for the
     CPU, computes the eager flow to round-off."""
-    cfg = small(nz=24, dt=0.0085, cn_solve=cn, poisson=poisson)
+    cfg = small(nz=16, dt=0.0085, cn_solve=cn, poisson=poisson)
     out = []
     for comp in (False, True):
         f = random_flow(S.Config(**{**cfg.__dict__, "compile": comp}), batch=2, seed=9)
@@ -864,10 +876,9 @@ def test_cfl_max_flag_stops_a_run_at_its_threshold(tmp_path):
         [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu", "--time",
          str(3 * cfg.dt), "--save-every", "1", "--init", str(tmp_path / "fast.h5"), "--runs-dir", str(tmp_path),
          "--run-name", name, *extra], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    r = run(name="a")
+    r, r2 = side_by_side(lambda: run(name="a"), lambda: run("--cfl-max", "2", name="b"))
     assert r.returncode == 2 and "CFL > 1.5" in r.stderr, r.stderr
-    r = run("--cfl-max", "2", name="b")
-    assert r.returncode == 0, r.stderr
+    assert r2.returncode == 0, r2.stderr
     assert S.TRIP_CFL_MAX > 1.8 and S.Config().cfl_max == 1.5
 
 
