@@ -696,7 +696,9 @@ def demo_steps(nsteps=20, **over):
 def test_default_path_pinned_demo_20_steps():
     f = demo_steps()
     dpdx = f.pop_log()["dpdx"][:, 0].numpy()
-    np.testing.assert_allclose(dpdx, PINNED_DPDX, rtol=1e-12, atol=0)
+    # dp/dx is the bulk correction over dt: the cancellation in 1 - <u*> lifts its round-off to ~1e-11
+    # relative, and a CPU of another vector width sums in another order (fields agree to 1e-14)
+    np.testing.assert_allclose(dpdx, PINNED_DPDX, rtol=1e-10, atol=0)
     for k, (s, s2, pt) in PINNED_FIELDS.items():
         a = getattr(f, k)[0]
         assert abs(float(a.sum()) - s) <= 1e-12 * max(1.0, abs(s)) + 1e-12, k
