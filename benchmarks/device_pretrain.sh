@@ -27,14 +27,14 @@ if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the trainin
 fi
 # LIMIT: a hard stop (s) below the call's own, so that whatever was written still gets copied
 train() { timeout -s INT "${LIMIT:-560}" python pretrain_marl.py --run-name "$RUN" $ARGS --time-budget "$BUDGET" --compile-cache "$CACHE" ${EXTRA:-} "$@"; }
-# each episode's checkpoint (its history holds the log) copied to $OUT as it is written: a call cut
-# short by the device's own limit still brings back the last finished episode
+# each episode's checkpoint (its history holds the log; written whole by one rename) copied to $OUT
+# as it appears: a call cut short by the device's own limit still brings back the last finished episode
 snapshot() {
   local last="" m
   while sleep 5; do
     m=$(stat -c %Y "runs/$RUN/checkpoint.pt" 2>/dev/null) || continue
     [ "$m" = "$last" ] && continue
-    sleep 1; cp "runs/$RUN/checkpoint.pt" "$OUT/checkpoint.pt.part" && mv "$OUT/checkpoint.pt.part" "$OUT/checkpoint.pt" && last=$m
+    cp "runs/$RUN/checkpoint.pt" "$OUT/checkpoint.pt.part" && mv "$OUT/checkpoint.pt.part" "$OUT/checkpoint.pt" && last=$m
   done
 }
 snapshot & SNAP=$!
