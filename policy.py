@@ -18,7 +18,8 @@ The network (48,833 parameters): Conv 3->16, GroupNorm(4), ReLU, MaxPool 2; Conv
 GroupNorm(4), ReLU, MaxPool 2; Linear 288->64; GRU cell 64->64; LayerNorm; Linear 64->1; tanh.
 Its arithmetic is written once, in grouped form (`_grouped_forward`): G parameter sets, each
 applied to its own N patches, as grouped convolutions and batched matmuls. G = 1 is the
-ordinary module call `net(obs, h)` used by the gradient-based (MARL) stage; G = B is the
+ordinary module call `net(obs, h)`, and `encode`/`recur`/`head` (the same step in three parts,
+which the MARL learner's unroll uses to encode all rows at once); G = B is the
 evolution strategy's population, B candidates in one forward. Grouped ops beat
 torch.vmap(functional_call) on CPU by 1.4-2x, 1 or 2 threads (vmap has no batch rule for
 aten::gru_cell and loops over candidates there); the two agree to float round-off.
@@ -153,10 +154,10 @@ def actions_to_wall(a, patch=4, width=1.5, scale=0.0512):
 # ---------------------------------------------------------------------------------------------
 # The network
 # ---------------------------------------------------------------------------------------------
-def _grouped_forward(p, obs, h, norm_groups):
-    """G parameter sets on G groups of N patches: p[name] (G, *shape), obs (G, N, 3, w, w),
-    h (G, N, H) -> a (G, N), h_new (G, N, H). Candidate g's channels are contiguous, so one
-    grouped conv / GroupNorm with G*groups groups normalises each candidate on its own."""
+def _grouped_encode(p, obs, norm_groups):
+    """The part of the step that does not see h: G parameter sets on G groups of N patches,
+    obs (G, N, 3, w, w) -> the GRU's input gates (G, N, 3H). Candidate g's channels are
+    contiguous, so one grouped conv / GroupNorm with G*groups groups normalises each on its own."""
     G, N = obs.shape[:2]
     x = obs.transpose(0, 1).reshape(N, -1, *obs.shape[-2:])         # (N, G*3, w, w)
     for conv, norm in (("conv.0", "conv.1"), ("conv.4", "conv.5")):
@@ -168,13 +169,28 @@ def _grouped_forward(p, obs, h, norm_groups):
         x = F.max_pool2d(F.relu(x), 2)
     x = x.reshape(N, G, -1).transpose(0, 1)                          # (G, N, 288)
     x = _linear(x, p["feature_proj.weight"], p["feature_proj.bias"])
-    # GRU cell: the torch.nn.GRUCell equations, gates stacked (r, z, n)
-    ir, iz, in_ = _linear(x, p["gru.weight_ih"], p["gru.bias_ih"]).chunk(3, -1)
+    return _linear(x, p["gru.weight_ih"], p["gru.bias_ih"])
+
+
+def _grouped_gru(p, gi, h):
+    """The recurrence: input gates gi (G, N, 3H), h (G, N, H) -> h_new. The torch.nn.GRUCell
+    equations, gates stacked (r, z, n)."""
+    ir, iz, in_ = gi.chunk(3, -1)
     hr, hz, hn = _linear(h, p["gru.weight_hh"], p["gru.bias_hh"]).chunk(3, -1)
     r, z = torch.sigmoid(ir + hr), torch.sigmoid(iz + hz)
-    h = (1 - z) * torch.tanh(in_ + r * hn) + z * h
+    return (1 - z) * torch.tanh(in_ + r * hn) + z * h
+
+
+def _grouped_head(p, h):
+    """h (G, N, H) -> raw action in (-1, 1), (G, N)."""
     y = F.layer_norm(h, h.shape[-1:]) * p["gru_norm.weight"].unsqueeze(1) + p["gru_norm.bias"].unsqueeze(1)
-    return torch.tanh(_linear(y, p["fc.weight"], p["fc.bias"])).squeeze(-1), h
+    return torch.tanh(_linear(y, p["fc.weight"], p["fc.bias"])).squeeze(-1)
+
+
+def _grouped_forward(p, obs, h, norm_groups):
+    """One step: p[name] (G, *shape), obs (G, N, 3, w, w), h (G, N, H) -> a (G, N), h_new (G, N, H)."""
+    h = _grouped_gru(p, _grouped_encode(p, obs, norm_groups), h)
+    return _grouped_head(p, h), h
 
 
 def _linear(x, w, b):
@@ -213,9 +229,25 @@ class PolicyNet(nn.Module):
 
     def forward(self, obs, h):
         """obs (N, 3, w, w), h (N, H) -> a (N,), h_new (N, H)."""
-        p = {k: v.unsqueeze(0) for k, v in self.named_parameters()}
-        a, h = _grouped_forward(p, obs.unsqueeze(0), h.unsqueeze(0), self.cfg.norm_groups)
+        a, h = _grouped_forward(self._p(), obs.unsqueeze(0), h.unsqueeze(0), self.cfg.norm_groups)
         return a[0], h[0]
+
+    # the step in three parts, for a learner that knows every row's observation before it
+    # unrolls: encode all rows in one batch, then only the GRU recurrence runs row by row
+    def encode(self, obs):
+        """obs (N, 3, w, w) -> the GRU's input gates (N, 3H)."""
+        return _grouped_encode(self._p(), obs.unsqueeze(0), self.cfg.norm_groups)[0]
+
+    def recur(self, gi, h):
+        """Input gates (N, 3H), h (N, H) -> h_new (N, H)."""
+        return _grouped_gru(self._p(), gi.unsqueeze(0), h.unsqueeze(0))[0]
+
+    def head(self, h):
+        """h (N, H) -> raw action (N,)."""
+        return _grouped_head(self._p(), h.unsqueeze(0))[0]
+
+    def _p(self):
+        return {k: v.unsqueeze(0) for k, v in self.named_parameters()}
 
     def population_forward(self, params, obs, h):
         """G candidates in one forward: params (G, d) flat rows, obs (G, N, 3, w, w),

@@ -83,6 +83,7 @@ import sys
 import time
 import typing
 from dataclasses import asdict, dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -191,6 +192,11 @@ class Args:
     learner_compile: bool = arg(True, "torch.compile the actors' per-actuation step and the critics inside the "
                                       "updates (CUDA only): it fuses the CNNs' norm, ReLU and pooling, which bound "
                                       "the update; equal to eager to round-off; set per invocation on --resume")
+    learner_unroll: str = arg("step", "how the updates unroll the actor over a window: step runs the whole "
+                                      "network row by row, as the controller does; batched encodes all rows' "
+                                      "patches in one pass and steps only the GRU row by row (equal to round-off; "
+                                      "on a 2-core CPU 1.7x slower an update, its big tensors out of cache); per "
+                                      "invocation")
     noise_start: float = arg(0.15, "exploration std on the raw action at the start")
     noise_end: float = arg(0.01, "exploration std at the end of the decay")
     noise_decay_actuations: typing.Optional[int] = arg(
@@ -290,7 +296,7 @@ def resolve(args, device):
     if not (0 <= args.gamma < 1 and args.tau <= 1):
         raise ConfigError(f"need 0 <= gamma < 1 and 0 < tau <= 1 (got {args.gamma}, {args.tau})")
     for k, options in dict(reward=("drag", "net_saving"), dtype=("float32", "float64"), reward_at=("end", "mean"),
-                           overlap_updates=("off", "lag", "streams"),
+                           overlap_updates=("off", "lag", "streams"), learner_unroll=("step", "batched"),
                            critic_pool=("flatten", "mean"), learner_precision=("fp32", "tf32")).items():
         if getattr(args, k) not in options:
             raise ConfigError(f"--{k.replace('_', '-')} {getattr(args, k)!r}: choose {' or '.join(options)}")
@@ -484,22 +490,56 @@ def prev_actions(batch):
     return torch.cat([batch["prev0"][:, None], batch["act"]], 1)
 
 
-def unroll(net, batch, rows, reset_every, grad_from=0, cfg=P.PolicyConfig()):
-    """Raw actions of `net` on the first `rows` rows of the windows (N, rows, Py, Px), its GRU
-    started from the stored state h0 and reset where the controller resets it. Rows before
-    grad_from run without gradient (the burn-in); masked rows leave the hidden state alone."""
+def actor_views(m, c=lambda f: f):
+    """What unroll calls on actor m: the whole step, and the step in three parts; c wraps each
+    (torch.compile for the compiled learner, lazily: only the views used are built)."""
+    return SimpleNamespace(step=c(m), encode=c(m.encode), recur=c(m.recur), head=c(m.head))
+
+
+def unroll(net, batch, rows, reset_every, grad_from=0, cfg=P.PolicyConfig(), batched=False):
+    """Raw actions of actor_views `net` on the first `rows` rows of the windows (N, rows, Py, Px),
+    its GRU started from the stored state h0 and reset where the controller resets it. Rows before
+    grad_from run without gradient (the burn-in); masked rows leave the hidden state alone.
+
+    Every row's observation is known beforehand (stored u', w' and the actions taken), so with
+    `batched` the CNN encoder runs once on all rows' patches of a part (burn-in, then the rest) and
+    only the GRU recurrence goes row by row; without it the whole step runs row by row, as the
+    controller runs it. The two agree to round-off."""
     obs, prev, h, t0, ok = batch["obs"], prev_actions(batch), batch["h0"], batch["t0"], batch["rows_ok"]
     N, Py, Px = batch["prev0"].shape
-    grad, out = torch.is_grad_enabled(), []
-    for j in range(rows):
-        with torch.set_grad_enabled(grad and j >= grad_from):
+    H = h.shape[-1]
+    grad, g0 = torch.is_grad_enabled(), min(grad_from, rows)
+
+    def part(lo, hi):   # rows lo .. hi-1 -> their raw actions (N, hi - lo, Py, Px)
+        nonlocal h
+        if batched:
+            o = P.make_observation(obs[:, lo:hi, 0].flatten(0, 1), obs[:, lo:hi, 1].flatten(0, 1),
+                                   prev[:, lo:hi].flatten(0, 1), cfg.patch, cfg.obs_scale)
+            gi = net.encode(o).view(N, hi - lo, Py * Px, -1)
+        acts, hs = [], []
+        for j in range(lo, hi):
             if reset_every:
                 h = torch.where(((t0 + j) % reset_every == 0)[:, None, None], 0, h)
-            o = P.make_observation(obs[:, j, 0], obs[:, j, 1], prev[:, j], cfg.patch, cfg.obs_scale)
-            a, h_new = net(o, h.reshape(-1, h.shape[-1]))
+            if batched:
+                h_new = net.recur(gi[:, j - lo].reshape(-1, gi.shape[-1]), h.reshape(-1, H))
+                hs.append(h_new)
+            else:
+                o = P.make_observation(obs[:, j, 0], obs[:, j, 1], prev[:, j], cfg.patch, cfg.obs_scale)
+                a, h_new = net.step(o, h.reshape(-1, H))
+                acts.append(a.view(N, Py, Px))
             h = torch.where(ok[:, j, None, None], h_new.view_as(h), h)
-            out.append(a.view(N, Py, Px))
-    return torch.stack(out, 1)
+        if batched:
+            return net.head(torch.stack(hs).reshape(-1, H)).view(hi - lo, N, Py, Px).transpose(0, 1)
+        return torch.stack(acts, 1)
+
+    out = []
+    if g0 > 0:
+        with torch.set_grad_enabled(False):
+            out.append(part(0, g0))
+    if rows > g0:
+        with torch.set_grad_enabled(grad):
+            out.append(part(g0, rows))
+    return torch.cat(out, 1)
 
 
 class Learner:
@@ -515,13 +555,17 @@ class Learner:
             p.requires_grad_(False)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=args.critic_lr)
-        # the unrolls call the actors 2(K + L) + 1 times an update on (N * Py * Px) patches, the critics
+        # the unrolls step the actors 2(K + L) + 1 times an update on (N * Py * Px) patches, the critics
         # run 3 times on N * L walls: compiled views share the modules' parameters (the state dict is
         # the eager modules')
         compile_ = args.learner_compile and torch.device(device).type == "cuda"
-        self.actor_step_fn, self.actor_targ_step_fn, self.critic_fn, self.critic_targ_fn = (
-            (torch.compile(m, dynamic=False) if compile_ else m)
-            for m in (self.actor, self.actor_targ, self.critic, self.critic_targ))
+        self.compile_views(torch.compile if compile_ else None)
+
+    def compile_views(self, compile_fn=None):
+        """The functions the updates call: the modules themselves, or compile_fn's views of them."""
+        c = (lambda f: compile_fn(f, dynamic=False)) if compile_fn else (lambda f: f)
+        self.actor_fns, self.actor_targ_fns = actor_views(self.actor, c), actor_views(self.actor_targ, c)
+        self.critic_fn, self.critic_targ_fn = c(self.critic), c(self.critic_targ)
 
     def _rows(self, batch, x, lo, hi):
         return x[:, lo:hi].reshape(-1, *x.shape[2:])
@@ -532,7 +576,7 @@ class Learner:
         prev, obs = prev_actions(batch), batch["obs"]
         m = batch["steps_ok"][:, K:].to(obs.dtype)                                # (N, L)
         with torch.no_grad():
-            a2 = unroll(self.actor_targ_step_fn, batch, W + 1, a.reset_every)[:, K + 1:]
+            a2 = unroll(self.actor_targ_fns, batch, W + 1, a.reset_every, batched=a.learner_unroll == "batched")[:, K + 1:]
             if a.target_noise > 0:
                 a2 = (a2 + (a.target_noise * torch.randn_like(a2)).clamp(-0.5, 0.5)).clamp(-1, 1)
             q2 = self.critic_targ_fn(self._rows(batch, obs, K + 1, W + 1), self._rows(batch, prev, K + 1, W + 1),
@@ -547,7 +591,8 @@ class Learner:
     def actor_loss(self, batch):
         a, K = self.args, self.args.burn_in
         W = K + a.seq_len
-        act = unroll(self.actor_step_fn, batch, W, a.reset_every, grad_from=K)        # (N, W, Py, Px) raw
+        act = unroll(self.actor_fns, batch, W, a.reset_every, grad_from=K,
+                     batched=a.learner_unroll == "batched")                       # (N, W, Py, Px) raw
         at, prev, obs = act[:, K:], prev_actions(batch), batch["obs"]
         m = batch["steps_ok"][:, K:].to(obs.dtype)
         n = m.sum().clamp(min=1)
@@ -1101,7 +1146,7 @@ def setup(argv):
             raise ConfigError(f"checkpoint settings do not fit this version of pretrain_marl.py ({e})") from None
         args.resume, args.device, args.threads, args.runs_dir = True, cli.device, cli.threads, cli.runs_dir
         args.learner_compile, args.compile_cache = cli.learner_compile, cli.compile_cache
-        args.overlap_updates = cli.overlap_updates
+        args.overlap_updates, args.learner_unroll = cli.overlap_updates, cli.learner_unroll
         args.time_budget = cli.time_budget
         args.run_name = cli.run_name   # a run folder copied under another name writes where it now is
         if cli.episodes is not None:

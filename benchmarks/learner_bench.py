@@ -3,7 +3,8 @@ synthetic windows of the mfu preset's shape: its batch of windows of K + L = 4 +
 16 x 16 patches, 64 x 64 wall. Rows (--rows): fp32 matmuls, TF32 matmuls (the default on CUDA),
 bf16 autocast (timing only: the Q values, ~100, would keep 3 significant digits), each eager or
 with the actors and critics compiled ('+compile', pretrain_marl's --learner-compile, the CUDA
-default).
+default), and with the actor's encoder run once on all rows of a window ('+batched',
+--learner-unroll batched).
 
     python benchmarks/learner_bench.py --out results/bench/learner.json     # on the GPU
 """
@@ -36,8 +37,10 @@ def main():
     ap.add_argument("--batch-size", type=int, default=pm.PRESET_DEFAULTS["mfu"]["batch_size"],
                     help="windows per update (default: the mfu preset's)")
     ap.add_argument("--rows", default="tf32,tf32+compile",
-                    help="comma list of fp32, tf32, bf16-autocast, each optionally +compile")
+                    help="comma list of fp32, tf32, bf16-autocast, each optionally +compile and/or +batched")
     ap.add_argument("--out", default="", help="JSON file for the rows ('' = print only)")
+    ap.add_argument("--profile", default="", help="text file for a torch.profiler table of 2 updates of each "
+                                                  "row, by device time ('' = none)")
     a = ap.parse_args()
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     args = pm.Args(preset="mfu")
@@ -48,11 +51,12 @@ def main():
     batch = windows(a.batch_size, args.burn_in, args.seq_len, grid, patches, dev)
     rows = []
     for name in a.rows.split(","):
-        prec, _, comp = name.partition("+")
-        if prec not in ("fp32", "tf32", "bf16-autocast") or comp not in ("", "compile"):
-            sys.exit(f"learner_bench.py: error: unknown row {name!r} (fp32, tf32, bf16-autocast, +compile)")
+        prec, *mods = name.split("+")
+        if prec not in ("fp32", "tf32", "bf16-autocast") or not set(mods) <= {"compile", "batched"}:
+            sys.exit(f"learner_bench.py: error: unknown row {name!r} (fp32, tf32, bf16-autocast, +compile, +batched)")
         args.learner_precision = "tf32" if prec == "tf32" else "fp32"
-        args.learner_compile = comp == "compile"
+        args.learner_compile = "compile" in mods
+        args.learner_unroll = "batched" if "batched" in mods else "step"
         torch.manual_seed(0)
         learner = pm.Learner(args, grid, dev, torch.float32)
         amp = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=prec == "bf16-autocast")
@@ -83,6 +87,18 @@ def main():
                    peak_gib=torch.cuda.max_memory_allocated() / 2**30 if dev.type == "cuda" else None)
         rows.append(row)
         print(json.dumps(row))
+        if a.profile:   # where the update's time goes: kernels by self device time
+            from torch.profiler import ProfilerActivity, profile
+            acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+            with profile(activities=acts) as prof:
+                for _ in range(2):
+                    step()
+                if dev.type == "cuda":
+                    torch.cuda.synchronize()
+            key = "self_cuda_time_total" if dev.type == "cuda" else "self_cpu_time_total"
+            with open(a.profile, "a") as f:
+                f.write(f"== {name}: 2 updates, {ms:.1f} ms each untraced\n")
+                f.write(prof.key_averages().table(sort_by=key, row_limit=25, max_name_column_width=70) + "\n")
     out = dict(device=torch.cuda.get_device_name() if dev.type == "cuda" else "cpu", torch=torch.__version__,
                rows=rows)
     if a.out:

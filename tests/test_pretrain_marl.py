@@ -128,9 +128,34 @@ def test_unroll_reproduces_the_deployed_controller():
         wins += rec.ready(t + 1)
     assert len(wins) == 4
     for w in wins:
-        out = pm.unroll(net, w, K + L, reset_every=4)
-        ok = w["steps_ok"]
-        torch.testing.assert_close(out[ok], w["act"][ok], rtol=0, atol=1e-12)
+        for batched in (False, True):
+            out = pm.unroll(pm.actor_views(net), w, K + L, reset_every=4, batched=batched)
+            ok = w["steps_ok"]
+            torch.testing.assert_close(out[ok], w["act"][ok], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("grad_from", [0, 2, 5])
+def test_batched_unroll_equals_the_stepwise_unroll_with_its_gradients(grad_from):
+    """--learner-unroll batched encodes all rows at once and steps only the GRU row by row: the same actions
+    and the same parameter gradients as the step-wise unroll, to fp64 round-off (the loss weighs
+    the burn-in rows too, so a gradient leaking through them would show)."""
+    torch.manual_seed(2)
+    _, batch = fake_episode()
+    batch = {k: (v.double() if v.is_floating_point() else v) for k, v in batch.items()}
+    net = P.PolicyNet().double()
+    P.set_flat(net, P.get_flat(net) + 0.1 * torch.randn(48_833, dtype=torch.float64))
+    rows = batch["obs"].shape[1]
+    wt = torch.randn(batch["prev0"].shape[0], rows, *batch["prev0"].shape[1:], dtype=torch.float64)
+    grads = []
+    for batched in (True, False):
+        net.zero_grad(set_to_none=True)
+        a = pm.unroll(pm.actor_views(net), batch, rows, 4, grad_from=grad_from, batched=batched)
+        (a * wt).sum().backward()
+        grads.append((a.detach(), [p.grad.clone() for p in net.parameters()]))
+    (a0, g0), (a1, g1) = grads
+    torch.testing.assert_close(a0, a1, rtol=0, atol=1e-13)
+    for p, q in zip(g0, g1):
+        torch.testing.assert_close(p, q, rtol=1e-10, atol=1e-13)
 
 
 # --- the updates -----------------------------------------------------------------------------------
@@ -159,13 +184,30 @@ def test_actor_update_decreases_its_loss():
     assert all(p.grad is None for p in learner.critic.parameters())   # the critic was held fixed
 
 
+def test_learner_unroll_batched_updates_the_same_parameters():
+    """--learner-unroll batched reaches the updates: two full updates move all four networks as
+    the step-wise unroll does, to float32 round-off."""
+    _, batch = fake_episode()
+    learners = []
+    for mode in ("step", "batched"):
+        torch.manual_seed(0)
+        learner = pm.Learner(small_args(learner_unroll=mode), (16, 16), "cpu", torch.float32)
+        for _ in range(2):
+            learner.update(batch)
+        learners.append(learner)
+    for net in ("actor", "critic", "actor_targ", "critic_targ"):
+        for (n, p), (_, q) in zip(getattr(learners[0], net).named_parameters(),
+                                  getattr(learners[1], net).named_parameters()):
+            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-6, msg=f"{net}.{n}")
+
+
 def test_penalties_match_their_definitions():
     """With a critic that returns 0, the actor loss is exactly the weighted Eq. (fitness) penalties."""
     torch.manual_seed(0)
     _, batch = fake_episode(K=1, L=3)
     args = small_args(burn_in=1, seq_len=3)
     learner = pm.Learner(args, (16, 16), "cpu", torch.float32)
-    raw = pm.unroll(learner.actor, batch, 4, args.reset_every).detach()
+    raw = pm.unroll(learner.actor_fns, batch, 4, args.reset_every).detach()
     a = raw - raw.mean((-2, -1), keepdim=True)          # the zero-mean decisions (the reference's terms)
     m = batch["steps_ok"][:, 1:].float()
     at = a[:, 1:]
@@ -467,10 +509,7 @@ def test_compiled_learner_updates_the_same_parameters():
         learner = pm.Learner(small_args(), (16, 16), "cpu", torch.float32)
         start = [p.detach().clone() for p in learner.actor.parameters()]
         if compiled:   # the CUDA gate forced open: the compiled views over the same modules
-            learner.actor_step_fn = torch.compile(learner.actor, dynamic=False, backend=BACKEND)
-            learner.actor_targ_step_fn = torch.compile(learner.actor_targ, dynamic=False, backend=BACKEND)
-            learner.critic_fn = torch.compile(learner.critic, dynamic=False, backend=BACKEND)
-            learner.critic_targ_fn = torch.compile(learner.critic_targ, dynamic=False, backend=BACKEND)
+            learner.compile_views(lambda f, **kw: torch.compile(f, backend=BACKEND, **kw))
         for _ in range(2):
             learner.update(batch)
         learners.append(learner)
