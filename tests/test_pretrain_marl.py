@@ -184,6 +184,13 @@ def test_actor_update_decreases_its_loss():
     assert all(p.grad is None for p in learner.critic.parameters())   # the critic was held fixed
 
 
+def assert_same_networks(a, b):
+    """Two learners hold the same four networks, to float32 round-off."""
+    for net in ("actor", "critic", "actor_targ", "critic_targ"):
+        for (n, p), (_, q) in zip(getattr(a, net).named_parameters(), getattr(b, net).named_parameters()):
+            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-6, msg=f"{net}.{n}")
+
+
 def test_learner_unroll_batched_updates_the_same_parameters():
     """--learner-unroll batched reaches the updates: two full updates move all four networks as
     the step-wise unroll does, to float32 round-off."""
@@ -195,10 +202,7 @@ def test_learner_unroll_batched_updates_the_same_parameters():
         for _ in range(2):
             learner.update(batch)
         learners.append(learner)
-    for net in ("actor", "critic", "actor_targ", "critic_targ"):
-        for (n, p), (_, q) in zip(getattr(learners[0], net).named_parameters(),
-                                  getattr(learners[1], net).named_parameters()):
-            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-6, msg=f"{net}.{n}")
+    assert_same_networks(*learners)
 
 
 def test_penalties_match_their_definitions():
@@ -513,8 +517,5 @@ def test_compiled_learner_updates_the_same_parameters():
         for _ in range(2):
             learner.update(batch)
         learners.append(learner)
-    for net in ("actor", "critic", "actor_targ", "critic_targ"):
-        for (n, p), (_, q) in zip(getattr(learners[0], net).named_parameters(),
-                                  getattr(learners[1], net).named_parameters()):
-            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-6, msg=f"{net}.{n}")
+    assert_same_networks(*learners)
     assert any((p != q).any() for p, q in zip(learners[1].actor.parameters(), start))   # it moved them
