@@ -1309,13 +1309,14 @@ def train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run
     E = args.episode_actuations
     log_path, ckpt_path = os.path.join(run_dir, "log.jsonl"), os.path.join(run_dir, "checkpoint.pt")
     bar = tqdm(total=args.episodes * E, initial=state["episode"] * E, unit="act", desc="marl")
-    est, stopped, done_here = None, False, 0
+    est, est_eval, stopped, done_here = None, None, False, 0
     while state["episode"] < args.episodes:
         ep = state["episode"]
         last = ep + 1 == args.episodes       # the final evaluation (train) stands for this one's
         eval_due = bool(args.eval_every) and (ep + 1) % args.eval_every == 0 and not last
         if args.time_budget and done_here:   # every invocation trains at least one episode
-            need = est * (1.15 + (eval_due or last)) + 15   # the episode, an evaluation, the writes
+            # the episode, an evaluation (a noise-free episode: the environments' part alone), the writes
+            need = 1.15 * (est + est_eval * (eval_due or last)) + 15
             if time.perf_counter() - T_START + need > args.time_budget:
                 stopped = True
                 break
@@ -1327,7 +1328,7 @@ def train_episodes(args, cfg, flow, ctrl, bank, rng, learner, buffer, state, run
         t0 = time.perf_counter()
         m = run_episode(flow, ctrl, bank, rng, args, state["dpdx0"], noise, learner, buffer, state, bar)
         wall = time.perf_counter() - t0
-        est, done_here = wall, done_here + 1
+        est, est_eval, done_here = wall, m["t_env"], done_here + 1
         state["episode"] = ep + 1
         entry = train_entry(args, ep, state, m, noise, buffer, wall)
         log_entry(state, log_path, entry)
