@@ -197,6 +197,9 @@ class Args:
                                       "patches in one pass and steps only the GRU row by row (equal to round-off; "
                                       "on a 2-core CPU 1.7x slower an update, its big tensors out of cache); per "
                                       "invocation")
+    critic_channels_last: bool = arg(False, "the critics' weights in channels-last layout, so that their "
+                                            "convolutions run as NHWC (equal to round-off; on a 2-core CPU no "
+                                            "faster); per invocation")
     noise_start: float = arg(0.15, "exploration std on the raw action at the start")
     noise_end: float = arg(0.01, "exploration std at the end of the decay")
     noise_decay_actuations: typing.Optional[int] = arg(
@@ -558,6 +561,9 @@ class Learner:
         # the unrolls step the actors 2(K + L) + 1 times an update on (N * Py * Px) patches, the critics
         # run 3 times on N * L walls: compiled views share the modules' parameters (the state dict is
         # the eager modules')
+        if args.critic_channels_last:   # in place, before the optimiser and the views are used
+            for m in (self.critic, self.critic_targ):
+                m.to(memory_format=torch.channels_last)
         compile_ = args.learner_compile and torch.device(device).type == "cuda"
         self.compile_views(torch.compile if compile_ else None)
 
@@ -1147,6 +1153,7 @@ def setup(argv):
         args.resume, args.device, args.threads, args.runs_dir = True, cli.device, cli.threads, cli.runs_dir
         args.learner_compile, args.compile_cache = cli.learner_compile, cli.compile_cache
         args.overlap_updates, args.learner_unroll = cli.overlap_updates, cli.learner_unroll
+        args.critic_channels_last = cli.critic_channels_last
         args.time_budget = cli.time_budget
         args.run_name = cli.run_name   # a run folder copied under another name writes where it now is
         if cli.episodes is not None:

@@ -2,8 +2,8 @@
 # One resumable chunk of the mfu pre-training on a GPU machine, its files copied to $OUT (8 at most).
 #   BUDGET=470 bash benchmarks/device_pretrain.sh            # resumes runs/$RUN, else the committed
 #   BENCH=1 BUDGET=430 bash benchmarks/device_pretrain.sh    # checkpoint in results/pretrain/$RUN
-#   BENCH=1 BENCH_ROWS=tf32+compile,tf32+compile+batched BENCH_PROFILE=1 AUTO_UNROLL=1 ...   # learner rows,
-#        a profile, and the training with the faster unroll
+#   BENCH=1 BENCH_ROWS=tf32+compile,tf32+compile+batched,tf32+compile+cl BENCH_PROFILE=1 AUTO_LEARNER=1 ...
+#        # learner rows, a profile, and the training with the options that were faster
 #   EVAL=100 BUDGET=330 bash benchmarks/device_pretrain.sh    # then the actor evaluated on the mfu, 100 t.u.
 #   OVERLAP=1 DEADLINE=... bash benchmarks/device_pretrain.sh  # then benchmarks/overlap_bench.py (~1.5 min; not with EVAL: 8 files)
 #   STREAMS_CHECK=1 ...   # first the CUDA test that --overlap-updates streams computes what lag does
@@ -24,16 +24,18 @@ if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset $
 # BENCH_ROWS: learner_bench.py's --rows; BENCH_PROFILE=1: its profile table too
 [ -n "${BENCH:-}" ] && timeout "${BENCH_LIMIT:-150}" python benchmarks/learner_bench.py --out "$OUT/learner_bench.json" \
   --rows "${BENCH_ROWS:-tf32,tf32+compile}" ${BENCH_PROFILE:+--profile "$OUT/learner_profile.txt"} 2>&1 | grep '^{'
-# AUTO_UNROLL=1 (with BENCH rows X and X+batched): train with --learner-unroll batched if its row was 10 % faster
-if [ -n "${AUTO_UNROLL:-}" ] && [ -f "$OUT/learner_bench.json" ]; then
+# AUTO_LEARNER=1 (with BENCH rows X, X+batched, X+cl): train with each option whose row was 10 % faster than X
+if [ -n "${AUTO_LEARNER:-}" ] && [ -f "$OUT/learner_bench.json" ]; then
   PICK=$(python - "$OUT/learner_bench.json" <<'PY'
 import json, sys
 ms = {r["precision"]: r["ms_per_update"] for r in json.load(open(sys.argv[1]))["rows"]}
-print("batched" if any(k.endswith("+batched") and k[:-8] in ms and v < 0.9 * ms[k[:-8]] for k, v in ms.items())
-      else "step")
+flags = {"batched": "--learner-unroll batched", "cl": "--critic-channels-last"}
+print(" ".join(f for m, f in flags.items()
+               if any(k.endswith("+" + m) and k[:-len(m) - 1] in ms and v < 0.9 * ms[k[:-len(m) - 1]]
+                      for k, v in ms.items())))
 PY
 )
-  echo "learner unroll: $PICK (from the bench rows)"; EXTRA="${EXTRA:-} --learner-unroll $PICK"
+  echo "learner options from the bench rows: ${PICK:-none}"; EXTRA="${EXTRA:-} $PICK"
 fi
 [ -n "${STREAMS_CHECK:-}" ] && timeout 300 python -m pytest -q -x tests/test_pretrain_marl.py -k streams_equal_lag_on_cuda \
   2>&1 | tail -4

@@ -3,8 +3,9 @@ synthetic windows of the mfu preset's shape: its batch of windows of K + L = 4 +
 16 x 16 patches, 64 x 64 wall. Rows (--rows): fp32 matmuls, TF32 matmuls (the default on CUDA),
 bf16 autocast (timing only: the Q values, ~100, would keep 3 significant digits), each eager or
 with the actors and critics compiled ('+compile', pretrain_marl's --learner-compile, the CUDA
-default), and with the actor's encoder run once on all rows of a window ('+batched',
---learner-unroll batched).
+default), with the actor's encoder run once on all rows of a window ('+batched',
+--learner-unroll batched), and with the critics' weights in channels-last layout ('+cl', so that
+their convolutions run as NHWC, --critic-channels-last).
 
     python benchmarks/learner_bench.py --out results/bench/learner.json     # on the GPU
 """
@@ -37,7 +38,7 @@ def main():
     ap.add_argument("--batch-size", type=int, default=pm.PRESET_DEFAULTS["mfu"]["batch_size"],
                     help="windows per update (default: the mfu preset's)")
     ap.add_argument("--rows", default="tf32,tf32+compile",
-                    help="comma list of fp32, tf32, bf16-autocast, each optionally +compile and/or +batched")
+                    help="comma list of fp32, tf32, bf16-autocast, each optionally +compile, +batched, +cl")
     ap.add_argument("--out", default="", help="JSON file for the rows ('' = print only)")
     ap.add_argument("--profile", default="", help="text file for a torch.profiler table of 2 updates of each "
                                                   "row, by device time ('' = none)")
@@ -52,12 +53,14 @@ def main():
     rows = []
     for name in a.rows.split(","):
         prec, *mods = name.split("+")
-        if prec not in ("fp32", "tf32", "bf16-autocast") or not set(mods) <= {"compile", "batched"}:
-            sys.exit(f"learner_bench.py: error: unknown row {name!r} (fp32, tf32, bf16-autocast, +compile, +batched)")
+        if prec not in ("fp32", "tf32", "bf16-autocast") or not set(mods) <= {"compile", "batched", "cl"}:
+            sys.exit(f"learner_bench.py: error: unknown row {name!r} (fp32, tf32, bf16-autocast, +compile, +batched, "
+                     "+cl)")
         args.learner_precision = "tf32" if prec == "tf32" else "fp32"
         args.learner_compile = "compile" in mods
         args.learner_unroll = "batched" if "batched" in mods else "step"
         torch.manual_seed(0)
+        args.critic_channels_last = "cl" in mods
         learner = pm.Learner(args, grid, dev, torch.float32)
         amp = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=prec == "bf16-autocast")
 

@@ -191,14 +191,15 @@ def assert_same_networks(a, b):
             torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-6, msg=f"{net}.{n}")
 
 
-def test_learner_unroll_batched_updates_the_same_parameters():
-    """--learner-unroll batched reaches the updates: two full updates move all four networks as
-    the step-wise unroll does, to float32 round-off."""
+@pytest.mark.parametrize("option", [dict(learner_unroll="batched"), dict(critic_channels_last=True)])
+def test_learner_layout_options_update_the_same_parameters(option):
+    """--learner-unroll batched and --critic-channels-last reach the updates: two full updates move
+    all four networks as the defaults do, to float32 round-off."""
     _, batch = fake_episode()
     learners = []
-    for mode in ("step", "batched"):
+    for kw in ({}, option):
         torch.manual_seed(0)
-        learner = pm.Learner(small_args(learner_unroll=mode), (16, 16), "cpu", torch.float32)
+        learner = pm.Learner(small_args(**kw), (16, 16), "cpu", torch.float32)
         for _ in range(2):
             learner.update(batch)
         learners.append(learner)
