@@ -5,7 +5,7 @@
 #    critics (--critic-channels-last), with a profile;
 # 2. the same compiled row with PyTorch's default cuBLAS workspaces (solver.py sets small ones);
 # 3. the CUDA test that --overlap-updates streams computes what lag does;
-# 4. overlap_bench.py: off / lag / streams episodes, with the unroll that won in 1.
+# 4. overlap_bench.py: off / lag / streams episodes, with the options that won in 1.
 # CACHE (default runs/compile_cache.bin) is read and written by 4.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
@@ -17,13 +17,8 @@ timeout "${BENCH_LIMIT:-220}" python benchmarks/learner_bench.py \
 CUBLAS_WORKSPACE_CONFIG=:4096:8 timeout 90 python benchmarks/learner_bench.py --rows tf32+compile \
   --out "$OUT/learner_bench_ws.json" 2>&1 | grep '^{'
 timeout 100 python -m pytest -q -x tests/test_pretrain_marl.py -k streams_equal_lag_on_cuda 2>&1 | tail -3
-UNROLL=$(python - "$OUT/learner_bench.json" <<'PY' 2>/dev/null || echo step
-import json, sys
-ms = {r["precision"]: r["ms_per_update"] for r in json.load(open(sys.argv[1]))["rows"]}
-print("batched" if ms["tf32+compile+batched"] < 0.9 * ms["tf32+compile"] else "step")
-PY
-)
-echo "overlap_bench with --learner-unroll $UNROLL"
-timeout "${OVERLAP_LIMIT:-130}" python benchmarks/overlap_bench.py --learner-unroll "$UNROLL" --compile-cache "$CACHE" \
+OPTS=$(python benchmarks/learner_bench.py --options-from "$OUT/learner_bench.json" 2>/dev/null)
+echo "overlap_bench with the learner options: ${OPTS:-none}"
+timeout "${OVERLAP_LIMIT:-130}" python benchmarks/overlap_bench.py $OPTS --compile-cache "$CACHE" \
   --out "$OUT/overlap.json" 2>&1 | tail -1 | cut -c1-2000
 ls -la "$OUT"

@@ -26,15 +26,7 @@ if [ -f "runs/$RUN/checkpoint.pt" ]; then ARGS="--resume"; else ARGS="--preset $
   --rows "${BENCH_ROWS:-tf32,tf32+compile}" ${BENCH_PROFILE:+--profile "$OUT/learner_profile.txt"} 2>&1 | grep '^{'
 # AUTO_LEARNER=1 (with BENCH rows X, X+batched, X+cl): train with each option whose row was 10 % faster than X
 if [ -n "${AUTO_LEARNER:-}" ] && [ -f "$OUT/learner_bench.json" ]; then
-  PICK=$(python - "$OUT/learner_bench.json" <<'PY'
-import json, sys
-ms = {r["precision"]: r["ms_per_update"] for r in json.load(open(sys.argv[1]))["rows"]}
-flags = {"batched": "--learner-unroll batched", "cl": "--critic-channels-last"}
-print(" ".join(f for m, f in flags.items()
-               if any(k.endswith("+" + m) and k[:-len(m) - 1] in ms and v < 0.9 * ms[k[:-len(m) - 1]]
-                      for k, v in ms.items())))
-PY
-)
+  PICK=$(python benchmarks/learner_bench.py --options-from "$OUT/learner_bench.json")
   echo "learner options from the bench rows: ${PICK:-none}"; EXTRA="${EXTRA:-} $PICK"
 fi
 [ -n "${STREAMS_CHECK:-}" ] && timeout 300 python -m pytest -q -x tests/test_pretrain_marl.py -k streams_equal_lag_on_cuda \

@@ -32,6 +32,19 @@ def windows(n, K, L, grid, patches, device):
                 steps_ok=torch.ones(n, W, dtype=torch.bool, device=device))
 
 
+# a row's modifier and the pretrain_marl options it times
+OPTIONS = {"batched": "--learner-unroll batched", "cl": "--critic-channels-last"}
+
+
+def faster_options(path, gain=0.9):
+    """The pretrain_marl options whose row X+mod of a --out file took under gain x row X's time."""
+    with open(path) as f:
+        ms = {r["precision"]: r["ms_per_update"] for r in json.load(f)["rows"]}
+    return [opt for mod, opt in OPTIONS.items()
+            if any(k.endswith("+" + mod) and k[:-len(mod) - 1] in ms and v < gain * ms[k[:-len(mod) - 1]]
+                   for k, v in ms.items())]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=20, help="timed updates per row")
@@ -42,7 +55,13 @@ def main():
     ap.add_argument("--out", default="", help="JSON file for the rows ('' = print only)")
     ap.add_argument("--profile", default="", help="text file for a torch.profiler table of 2 updates of each "
                                                   "row, by device time ('' = none)")
+    ap.add_argument("--options-from", default="", metavar="JSON",
+                    help="print the pretrain_marl options whose rows in this --out file were 10 %% faster than "
+                         "the same row without them, and exit")
     a = ap.parse_args()
+    if a.options_from:
+        print(" ".join(faster_options(a.options_from)))
+        return
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     args = pm.Args(preset="mfu")
     for k, v in pm.PRESET_DEFAULTS["mfu"].items():
@@ -59,8 +78,8 @@ def main():
         args.learner_precision = "tf32" if prec == "tf32" else "fp32"
         args.learner_compile = "compile" in mods
         args.learner_unroll = "batched" if "batched" in mods else "step"
-        torch.manual_seed(0)
         args.critic_channels_last = "cl" in mods
+        torch.manual_seed(0)
         learner = pm.Learner(args, grid, dev, torch.float32)
         amp = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=prec == "bf16-autocast")
 

@@ -36,6 +36,7 @@ def main():
                     help="compiled actors and critics in the updates (the CUDA default)")
     ap.add_argument("--learner-unroll", default="step", choices=("step", "batched"),
                     help="pretrain_marl's --learner-unroll for the updates")
+    ap.add_argument("--critic-channels-last", action="store_true", help="pretrain_marl's --critic-channels-last")
     ap.add_argument("--compile-cache", default="", help=S.COMPILE_CACHE_HELP)
     ap.add_argument("--out", default="", help="JSON file of the timings ('' = print only)")
     a = ap.parse_args()
@@ -44,7 +45,8 @@ def main():
     S.load_compile_cache(a.compile_cache)
     dev = S.pick_device("auto")
     args = pm.Args(preset=a.preset, learner_compile=a.learner_compile, episode_actuations=a.actuations,
-                   random_actuations=0, learner_unroll=a.learner_unroll)
+                   random_actuations=0, learner_unroll=a.learner_unroll,
+                   critic_channels_last=a.critic_channels_last)
     cfg = pm.resolve(args, dev)
     args.learning_starts = args.batch_size * args.seq_len   # updates from the first windows on
     flow = S.Channel(cfg, batch=args.envs, device=dev, dtype=torch.float32)
@@ -73,7 +75,7 @@ def main():
     out = dict(device=torch.cuda.get_device_name() if dev.type == "cuda" else "cpu", torch=torch.__version__,
                commit=S.git_commit(), preset=a.preset, envs=flow.B, batch=args.batch_size,
                actuations=a.actuations, learner_compile=bool(args.learner_compile and dev.type == "cuda"),
-               learner_unroll=args.learner_unroll,
+               learner_unroll=args.learner_unroll, critic_channels_last=args.critic_channels_last,
                warm_up_s=warm_s, rows=rows)
     print(json.dumps(out))
     if a.out:
