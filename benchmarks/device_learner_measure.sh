@@ -16,7 +16,7 @@ timeout "${BENCH_LIMIT:-220}" python benchmarks/learner_bench.py \
   --out "$OUT/learner_bench.json" 2>&1 | grep '^{'
 CUBLAS_WORKSPACE_CONFIG=:4096:8 timeout 90 python benchmarks/learner_bench.py --rows tf32+compile \
   --out "$OUT/learner_bench_ws.json" 2>&1 | grep '^{'
-timeout 100 python -m pytest -q -x tests/test_pretrain_marl.py -k streams_equal_lag_on_cuda 2>&1 | tail -3
+timeout 240 python -m pytest -q -x tests/test_pretrain_marl.py -k streams_equal_lag_on_cuda 2>&1 | tail -3
 OPTS=$(python benchmarks/learner_bench.py --options-from "$OUT/learner_bench.json" 2>/dev/null)
 echo "overlap_bench with the learner options: ${OPTS:-none}"
 timeout "${OVERLAP_LIMIT:-130}" python benchmarks/overlap_bench.py $OPTS --compile-cache "$CACHE" \

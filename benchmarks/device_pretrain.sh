@@ -7,9 +7,12 @@
 #   EVAL=100 BUDGET=330 bash benchmarks/device_pretrain.sh    # then the actor evaluated on the mfu, 100 t.u.
 #   OVERLAP=1 DEADLINE=... bash benchmarks/device_pretrain.sh  # then benchmarks/overlap_bench.py (~1.5 min; not with EVAL: 8 files)
 #   STREAMS_CHECK=1 ...   # first the CUDA test that --overlap-updates streams computes what lag does
+#   STREAMS_CHECK=1 AUTO_STREAMS=1 ...   # and, if it passes, the training with --overlap-updates streams
 #   DEADLINE=$(( $(date +%s) + 500 )) bash benchmarks/device_pretrain.sh   # training ends by then (budget, hard stop)
-# CACHE (default runs/compile_cache.bin, carried to the machine): torch.compile's portable cache, read at the
-# start and returned when there is room among the 8 files, so that a fresh machine skips most of the compile.
+# CACHE (default runs/compile_cache.bin): torch.compile's portable cache, read at the start and written at the
+# end. It is too big to come back whole (16 MiB a file), so it returns gzipped in parts of 15 MiB
+# (compile_cache.bin.gz.partNN) when the 8 files have room for them; keep_pretrain_chunk.sh joins them
+# into runs/compile_cache.bin.gz, and a run call that carries that file gives a fresh machine the cache.
 # On a machine that ran the previous chunk, runs/$RUN/buffer.pt continues the replay buffer exactly;
 # on a fresh one the run refills it (pretrain_marl.py logs that as a flush).
 set -uo pipefail
@@ -17,6 +20,9 @@ export PYTHONUNBUFFERED=1
 RUN=${RUN:-mfu_marl}; BUDGET=${BUDGET:-470}; CACHE=${CACHE:-runs/compile_cache.bin}; KEEP=results/pretrain/$RUN; PRESET=${PRESET:-mfu}
 OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN"
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
+if [ ! -f "$CACHE" ] && [ -f "$CACHE.gz" ]; then   # carried from the machine before
+  gzip -dc "$CACHE.gz" > "$CACHE.part" && mv "$CACHE.part" "$CACHE" && echo "compile cache unpacked from $CACHE.gz"
+fi
 if [ ! -f "runs/$RUN/checkpoint.pt" ] && [ -f "$KEEP/checkpoint.pt" ]; then
   cp "$KEEP/checkpoint.pt" "runs/$RUN/" && echo "fresh machine: checkpoint restored from $KEEP"
 fi
@@ -29,8 +35,13 @@ if [ -n "${AUTO_LEARNER:-}" ] && [ -f "$OUT/learner_bench.json" ]; then
   PICK=$(python benchmarks/learner_bench.py --options-from "$OUT/learner_bench.json")
   echo "learner options from the bench rows: ${PICK:-none}"; EXTRA="${EXTRA:-} $PICK"
 fi
-[ -n "${STREAMS_CHECK:-}" ] && timeout 300 python -m pytest -q -x tests/test_pretrain_marl.py -k streams_equal_lag_on_cuda \
-  2>&1 | tail -4
+if [ -n "${STREAMS_CHECK:-}" ]; then   # AUTO_STREAMS=1: train with the side stream only where this check passed
+  timeout "${STREAMS_LIMIT:-240}" python -m pytest -q -x tests/test_pretrain_marl.py -k streams_equal_lag_on_cuda \
+    > "runs/streams_check.log" 2>&1; src=$?
+  tail -4 runs/streams_check.log; echo "streams check rc=$src"
+  [ $src -eq 0 ] && grep -q " passed" runs/streams_check.log && [ -n "${AUTO_STREAMS:-}" ] && \
+    EXTRA="${EXTRA:-} --overlap-updates streams" && echo "training with --overlap-updates streams"
+fi
 if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which the training must have ended
   LIMIT=$(( DEADLINE - $(date +%s) )); BUDGET=$(( LIMIT - ${MARGIN:-60} )); echo "training: budget $BUDGET s, hard stop $LIMIT s"
 fi
@@ -73,7 +84,15 @@ if [ -n "${OVERLAP:-}" ]; then   # could the updates run beside the next actuati
   timeout "${OVERLAP_LIMIT:-150}" python benchmarks/overlap_bench.py --compile-cache "$CACHE" --out "$OUT/overlap.json" \
     2>&1 | tail -3; echo "overlap rc=$?"
 fi
-[ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "$CACHE" "$OUT/compile_cache.bin" 2>/dev/null
+if [ -f "$CACHE" ] && [ -z "${NO_CACHE_BACK:-}" ]; then   # the cache in gzipped parts, if all of them fit
+  rm -f runs/cache_back.gz.part*; gzip -1 -c "$CACHE" > runs/cache_back.gz && split -b 15M -d runs/cache_back.gz runs/cache_back.gz.part
+  n=$(ls runs/cache_back.gz.part* | wc -l); free=$(( 8 - $(ls "$OUT" | wc -l) ))
+  used=$(du -cb "$OUT"/* 2>/dev/null | tail -1 | cut -f1); size=$(stat -c %s runs/cache_back.gz)
+  echo "compile cache: $(stat -c %s "$CACHE") bytes, gzipped $size in $n part(s); $free file(s) free"
+  if [ "$n" -le "$free" ] && [ $(( used + size )) -lt $(( 63 * 1048576 )) ]; then
+    for f in runs/cache_back.gz.part*; do cp "$f" "$OUT/compile_cache.bin.gz.${f##*.gz.}"; done
+  fi
+fi
 python - "$OUT/log.jsonl" <<'PY' 2>/dev/null
 import json, sys
 for l in open(sys.argv[1]):

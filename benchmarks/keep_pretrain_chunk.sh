@@ -26,6 +26,10 @@ done
 [ -f "$SRC/eval.log" ] && tr '\r' '\n' < "$SRC/eval.log" | grep -v '^\s*$' | tail -40 > "$KEEP/eval.log"
 # benchmarks/overlap_bench.py's timings (OVERLAP=1), raw output behind BENCHMARKS.md
 [ -f "$SRC/overlap.json" ] && mkdir -p results/bench && install -m 644 "$SRC/overlap.json" results/bench/overlap.json
-# the compile cache stays out of git: carried to the next machine from runs/ (carry runs/compile_cache.bin)
-[ -f "$SRC/compile_cache.bin" ] && mkdir -p runs && install -m 644 "$SRC/compile_cache.bin" runs/compile_cache.bin
+# the compile cache stays out of git: its gzipped parts joined in runs/, carried to the next machine
+# (carry runs/compile_cache.bin.gz; device_pretrain.sh unpacks it)
+if ls "$SRC"/compile_cache.bin.gz.part* >/dev/null 2>&1; then
+  mkdir -p runs && cat "$SRC"/compile_cache.bin.gz.part* > runs/compile_cache.bin.gz.tmp && gzip -t runs/compile_cache.bin.gz.tmp \
+    && mv runs/compile_cache.bin.gz.tmp runs/compile_cache.bin.gz && echo "compile cache: runs/compile_cache.bin.gz"
+fi
 ls -la "$KEEP"

@@ -325,8 +325,11 @@ def test_overlapped_updates_lag_the_actor_and_resume_exactly(tmp_path, uninterru
 def test_streams_equal_lag_on_cuda(tmp_path):
     """On a GPU: the side stream changes when the steps run, not what they compute. The lag algorithm
     on one stream and on two (compiled solver and learner, as in production) give the same log to
-    round-off: a missing wait between the streams would show as a difference here."""
-    cuda = [a if a != "cpu" else "cuda" for a in TINY] + ["--episodes", "2", "--episode-actuations", "8", *COMMON]
+    round-off: a missing wait between the streams would show as a difference here. The learner options
+    are the production run's; the second run reads the compile cache the first one wrote."""
+    cuda = [a if a != "cpu" else "cuda" for a in TINY] + ["--episodes", "2", "--episode-actuations", "8", *COMMON,
+                                                          "--learner-unroll", "batched", "--critic-channels-last",
+                                                          "--compile-cache", str(tmp_path / "compile_cache.bin")]
     logs = {}
     for mode in ("lag", "streams"):
         p = subprocess.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), *cuda, "--run-name", mode,

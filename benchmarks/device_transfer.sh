@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The pretrained actor transferred unchanged to the paper domain (256 x 256 x 100), beside the
+# uncontrolled flow and opposition control in one batch, on one GPU (~5 min on a fresh machine):
+#   bash benchmarks/device_transfer.sh                    # POLICY: policies/gru_marl_mfu.pt, else the run's
+#   POLICY=results/pretrain/mfu_marl/policy.pt WINDOW=100 bash benchmarks/device_transfer.sh
+#   PRESET=demo FIELD_ARGS="--preset demo --bank data/demo_field.h5 --tile 1 1 --time 2" WINDOW=1 \
+#     EXTRA="--device cpu" bash benchmarks/device_transfer.sh      # a check of the commands on a CPU
+# 1. the paper-domain field, made from the shipped mfu bank (benchmarks/make_paper_field.py, 300 t.u. of
+#    uncontrolled spin-up, seed 0; deterministic, so a fresh machine makes it again rather than carry 105 MB);
+#    kept in runs/fields/ while the machine stays up;
+# 2. evaluate.py --preset paper: noctrl, opposition and the actor, settle 8 intervals, WINDOW t.u. each.
+# To $OUT: the evaluation's summary and DR table, the field's spin-up record, the logs
+# (analyze.py makes the figures and the other tables from the summary here).
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-runs/out}; mkdir -p "$OUT"
+POLICY=${POLICY:-policies/gru_marl_mfu.pt}; [ -f "$POLICY" ] || POLICY=results/pretrain/mfu_marl/policy.pt
+WINDOW=${WINDOW:-100}; NAME=${RUN:-eval_paper_transfer}; FIELD=${FIELD:-runs/fields/paper_field.h5}
+nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader 2>/dev/null
+T0=$(date +%s)
+if [ ! -f "$FIELD" ]; then
+  mkdir -p "$(dirname "$FIELD")"
+  timeout "${FIELD_LIMIT:-240}" python benchmarks/make_paper_field.py ${FIELD_ARGS:---time 300} --seed 0 \
+    --out "$FIELD" --stats "$(dirname "$FIELD")/paper_stats" > "$OUT/field.log" 2>&1; echo "field rc=$? after $(( $(date +%s) - T0 )) s"; tail -3 "$OUT/field.log"
+fi
+[ -f "$FIELD" ] || { echo "device_transfer.sh: error: no $FIELD" >&2; exit 2; }
+cp "${FIELD%.h5}.json" "$OUT/paper_field.json" 2>/dev/null
+T1=$(date +%s)
+timeout "${EVAL_LIMIT:-300}" python evaluate.py --preset "${PRESET:-paper}" --init "$FIELD" --spinup-time 0 --gru-marl "$POLICY" \
+  --cases noctrl,opposition,gru_marl --window-learnt "$WINDOW" --window-baseline "$WINDOW" --run-name "$NAME" \
+  --overwrite --no-progress ${EXTRA:-} > "$OUT/eval.log" 2>&1
+echo "eval rc=$? after $(( $(date +%s) - T1 )) s"; tail -12 "$OUT/eval.log"
+cp "runs/$NAME/summary.json" "runs/$NAME/tab_dr.md" "$OUT/" 2>/dev/null
+ls -la "$OUT"
