@@ -451,3 +451,39 @@ def test_opposition_every_step_resenses_inside_the_interval(inputs, run_dir, tmp
     assert a["noctrl"]["dpdx_mean"] == pytest.approx(b["noctrl"]["dpdx_mean"], rel=1e-13, abs=0)
     assert abs(a["opposition"]["dpdx_mean"] / b["opposition"]["dpdx_mean"] - 1) > 1e-6
     assert E.main(argv(inputs, tmp_path / "bad", "--opposition-every", "3")) == 2   # does not divide
+
+
+def test_pool_members_reads_each_start_against_its_own_reference(tmp_path):
+    """benchmarks/pool_members.py: per-start DR against that start's uncontrolled flow, their mean and
+    spread; the DR of the pooled means; the same start twice or a missing reference is a one-line error."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "benchmarks"))
+    import pool_members
+
+    def summary(member, ref, case):
+        c = lambda d: dict(status="ok", t_window=100.0, dpdx_mean=d, dr=1 - d / ref, dr_se=0.04,  # noqa: E731
+                           net_saving=1 - d / ref)
+        return dict(run=f"m{member}", config=dict(init_member=member), cases=dict(noctrl=c(ref), gru_marl=c(case)))
+
+    rows, pooled = pool_members.pool([summary(0, -0.004, -0.003), summary(1, -0.0036, -0.003)])
+    g = pooled["gru_marl"]
+    assert g["dr_per_start"] == pytest.approx([0.25, 1 / 6])
+    assert g["dr_mean"] == pytest.approx((0.25 + 1 / 6) / 2)
+    assert g["dr_se_over_starts"] == pytest.approx(abs(0.25 - 1 / 6) / 2)   # s.d. (ddof 1) / sqrt(2)
+    assert g["dr_of_pooled_means"] == pytest.approx(1 - 0.003 / 0.0038)
+    assert pooled["noctrl"]["dr_mean"] == 0 and [r["member"] for r in rows] == [0, 1]
+    paths = []
+    for i, s in enumerate((summary(0, -0.004, -0.003), summary(0, -0.0036, -0.003))):
+        paths.append(tmp_path / f"s{i}.json")
+        paths[-1].write_text(json.dumps(s))
+    p = subprocess.run([sys.executable, str(root / "benchmarks" / "pool_members.py"), *map(str, paths)],
+                       capture_output=True, text=True)
+    assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "the same start twice" in p.stderr
+    out = tmp_path / "pooled.json"
+    bad = summary(1, -0.0036, -0.003)
+    bad["cases"]["noctrl"]["status"] = "diverged"
+    paths[1].write_text(json.dumps(bad))
+    p = subprocess.run([sys.executable, str(root / "benchmarks" / "pool_members.py"), *map(str, paths), "--out", str(out)],
+                       capture_output=True, text=True)
+    assert p.returncode != 0 and "no uncontrolled case" in p.stderr and not out.exists()

@@ -1,0 +1,79 @@
+"""One controller's DR pooled over several independent starts: evaluate.py summaries of the same
+cases run from different --init-member's of one bank, each DR against the uncontrolled flow of its
+own batch. One 100-t.u. window of the mfu has a block standard error of 4-5 % in DR, mostly from
+its uncontrolled reference; starts that share nothing but the bank give a spread to read the mean by.
+
+    for m in 0 1 2 3 4 5 6; do
+      python evaluate.py --preset mfu --init data/mfu_bank.h5 --init-member $m --gru-marl P \\
+          --cases noctrl,opposition,gru_marl --window-learnt 100 --window-baseline 100 --run-name eval_m$m
+    done
+    python benchmarks/pool_members.py runs/eval_m*/summary.json --out results/.../pooled.json
+
+Per case: the mean over starts of the per-start DR with its standard error (spread / sqrt(n)), and
+the DR of the pooled means, 1 - mean(dp/dx of the case) / mean(dp/dx uncontrolled), the same
+starts in both. Written as JSON (--out) and printed as a markdown table.
+"""
+import argparse
+import json
+import math
+import os
+import sys
+
+
+def pool(summaries):
+    """summaries: evaluate.py summary dicts. Returns (per-start rows, per-case pooled dict)."""
+    rows, cases = [], None
+    for s in summaries:
+        c = s["cases"]
+        if c.get("noctrl", {}).get("status") != "ok":
+            raise ValueError(f"{s.get('run')}: no uncontrolled case to read the DR against")
+        names = [k for k, v in c.items() if v.get("status") == "ok"]
+        cases = names if cases is None else [k for k in cases if k in names]
+        rows.append(dict(run=s.get("run"), member=s["config"].get("init_member"), t_window=c["noctrl"]["t_window"],
+                         **{k: dict(dr=c[k]["dr"], dr_se=c[k]["dr_se"], dpdx=c[k]["dpdx_mean"],
+                                    net_saving=c[k]["net_saving"]) for k in names}))
+    members = [r["member"] for r in rows]
+    if len(set(members)) != len(members):
+        raise ValueError(f"the same start twice among the summaries (members {members})")
+    n, out = len(rows), {}
+    ref = sum(r["noctrl"]["dpdx"] for r in rows) / n
+    for k in cases:
+        dr = [r[k]["dr"] for r in rows]
+        mean = sum(dr) / n
+        se = math.sqrt(sum((x - mean) ** 2 for x in dr) / (n - 1) / n) if n > 1 else float("nan")
+        out[k] = dict(dr_mean=mean, dr_se_over_starts=se, dr_of_pooled_means=1 - sum(r[k]["dpdx"] for r in rows) / n / ref,
+                      net_saving_mean=sum(r[k]["net_saving"] for r in rows) / n, dr_per_start=dr, n=n)
+    return rows, out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("summaries", nargs="+", help="evaluate.py summary.json files, one per start")
+    ap.add_argument("--out", default="", help="JSON file for the pooled result (written atomically)")
+    a = ap.parse_args()
+    try:
+        summaries = []
+        for p in a.summaries:
+            with open(p) as f:
+                summaries.append(json.load(f))
+        rows, pooled = pool(summaries)
+    except (OSError, ValueError, KeyError, json.JSONDecodeError) as e:
+        sys.exit(f"pool_members.py: error: {e}")
+    print(f"| case | DR, mean over {len(rows)} starts ± s.e. | DR of the pooled dp/dx | net saving | per start |")
+    print("|---|---|---|---|---|")
+    for k, v in pooled.items():
+        print(f"| {k} | {100 * v['dr_mean']:.1f} % ± {100 * v['dr_se_over_starts']:.1f} % | "
+              f"{100 * v['dr_of_pooled_means']:.1f} % | {100 * v['net_saving_mean']:.1f} % | "
+              + ", ".join(f"{100 * x:.1f}" for x in v["dr_per_start"]) + " |")
+    if a.out:
+        doc = dict(what="DR pooled over independent starts (benchmarks/pool_members.py)",
+                   sources=a.summaries, starts=rows, pooled=pooled)
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        tmp = a.out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(doc, f, indent=1)
+        os.replace(tmp, a.out)
+
+
+if __name__ == "__main__":
+    main()
