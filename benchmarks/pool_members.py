@@ -9,9 +9,10 @@ its uncontrolled reference; starts that share nothing but the bank give a spread
     done
     python benchmarks/pool_members.py runs/eval_m*/summary.json --out results/.../pooled.json
 
-Per case: the mean over starts of the per-start DR with its standard error (spread / sqrt(n)), and
-the DR of the pooled means, 1 - mean(dp/dx of the case) / mean(dp/dx uncontrolled), the same
-starts in both. Written as JSON (--out) and printed as a markdown table.
+Per case: the mean over starts of the per-start DR with its standard error (spread / sqrt(n)), the
+DR of the pooled means, 1 - mean(dp/dx of the case) / mean(dp/dx uncontrolled), the same starts in
+both, and the DR minus opposition's (--against) start by start: both read against the same
+uncontrolled flow, so that flow's own fluctuation cancels from the difference (to first order). Written as JSON (--out) and printed as a markdown table.
 """
 import argparse
 import json
@@ -20,8 +21,9 @@ import os
 import sys
 
 
-def pool(summaries):
-    """summaries: evaluate.py summary dicts. Returns (per-start rows, per-case pooled dict)."""
+def pool(summaries, against="opposition"):
+    """summaries: evaluate.py summary dicts. Returns (per-start rows, per-case pooled dict); each case's DR
+    minus the --against case's, paired by start, with its standard error, where that case ran."""
     rows, cases = [], None
     for s in summaries:
         c = s["cases"]
@@ -43,6 +45,13 @@ def pool(summaries):
         se = math.sqrt(sum((x - mean) ** 2 for x in dr) / (n - 1) / n) if n > 1 else float("nan")
         out[k] = dict(dr_mean=mean, dr_se_over_starts=se, dr_of_pooled_means=1 - sum(r[k]["dpdx"] for r in rows) / n / ref,
                       net_saving_mean=sum(r[k]["net_saving"] for r in rows) / n, dr_per_start=dr, n=n)
+    if against in out:   # paired by start: the same uncontrolled trajectory under both cases
+        for k in out:
+            d = [a - b for a, b in zip(out[k]["dr_per_start"], out[against]["dr_per_start"])]
+            m = sum(d) / n
+            out[k][f"dr_minus_{against}"] = m
+            out[k][f"dr_minus_{against}_se"] = (math.sqrt(sum((x - m) ** 2 for x in d) / (n - 1) / n) if n > 1
+                                                else float("nan"))
     return rows, out
 
 
@@ -50,20 +59,24 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("summaries", nargs="+", help="evaluate.py summary.json files, one per start")
     ap.add_argument("--out", default="", help="JSON file for the pooled result (written atomically)")
+    ap.add_argument("--against", default="opposition", help="the case each DR is also compared with, start by start")
     a = ap.parse_args()
     try:
         summaries = []
         for p in a.summaries:
             with open(p) as f:
                 summaries.append(json.load(f))
-        rows, pooled = pool(summaries)
+        rows, pooled = pool(summaries, a.against)
     except (OSError, ValueError, KeyError, json.JSONDecodeError) as e:
         sys.exit(f"pool_members.py: error: {e}")
-    print(f"| case | DR, mean over {len(rows)} starts ± s.e. | DR of the pooled dp/dx | net saving | per start |")
-    print("|---|---|---|---|---|")
+    vs = f"dr_minus_{a.against}"
+    print(f"| case | DR, mean over {len(rows)} starts ± s.e. | DR of the pooled dp/dx | net saving | "
+          f"minus {a.against}, paired | per start |")
+    print("|---|---|---|---|---|---|")
     for k, v in pooled.items():
+        diff = f"{100 * v[vs]:+.1f} ± {100 * v[vs + '_se']:.1f}" if vs in v else "–"
         print(f"| {k} | {100 * v['dr_mean']:.1f} % ± {100 * v['dr_se_over_starts']:.1f} % | "
-              f"{100 * v['dr_of_pooled_means']:.1f} % | {100 * v['net_saving_mean']:.1f} % | "
+              f"{100 * v['dr_of_pooled_means']:.1f} % | {100 * v['net_saving_mean']:.1f} % | {diff} | "
               + ", ".join(f"{100 * x:.1f}" for x in v["dr_per_start"]) + " |")
     if a.out:
         doc = dict(what="DR pooled over independent starts (benchmarks/pool_members.py)",

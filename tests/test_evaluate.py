@@ -466,8 +466,9 @@ def test_pool_members_reads_each_start_against_its_own_reference(tmp_path):
                            net_saving=1 - d / ref)
         return dict(run=f"m{member}", config=dict(init_member=member), cases=dict(noctrl=c(ref), gru_marl=c(case)))
 
-    rows, pooled = pool_members.pool([summary(0, -0.004, -0.003), summary(1, -0.0036, -0.003)])
+    rows, pooled = pool_members.pool([summary(0, -0.004, -0.003), summary(1, -0.0036, -0.003)], against="gru_marl")
     g = pooled["gru_marl"]
+    assert g["dr_minus_gru_marl"] == 0 and pooled["noctrl"]["dr_minus_gru_marl"] == pytest.approx(-g["dr_mean"])
     assert g["dr_per_start"] == pytest.approx([0.25, 1 / 6])
     assert g["dr_mean"] == pytest.approx((0.25 + 1 / 6) / 2)
     assert g["dr_se_over_starts"] == pytest.approx(abs(0.25 - 1 / 6) / 2)   # s.d. (ddof 1) / sqrt(2)
