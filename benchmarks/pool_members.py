@@ -1,7 +1,7 @@
 """One controller's DR pooled over several independent starts: evaluate.py summaries of the same
 cases run from different --init-member's of one bank, each DR against the uncontrolled flow of its
 own batch. One 100-t.u. window of the mfu has a block standard error of 4-5 % in DR, mostly from
-its uncontrolled reference; starts that share nothing but the bank give a spread to read the mean by.
+its uncontrolled reference; starts from different bank members give a spread to read the mean by.
 
     for m in 0 1 2 3 4 5 6; do
       python evaluate.py --preset mfu --init data/mfu_bank.h5 --init-member $m --gru-marl P \\
@@ -12,7 +12,8 @@ its uncontrolled reference; starts that share nothing but the bank give a spread
 Per case: the mean over starts of the per-start DR with its standard error (spread / sqrt(n)), the
 DR of the pooled means, 1 - mean(dp/dx of the case) / mean(dp/dx uncontrolled), the same starts in
 both, and the DR minus opposition's (--against) start by start: both read against the same
-uncontrolled flow, so that flow's own fluctuation cancels from the difference (to first order). Written as JSON (--out) and printed as a markdown table.
+uncontrolled flow, so that flow's own fluctuation cancels from the difference (to first order).
+Written as JSON (--out) and printed as a markdown table.
 """
 import argparse
 import json
