@@ -21,6 +21,9 @@ import math
 import os
 import sys
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import solver as S  # noqa: E402
+
 
 def pool(summaries, against="opposition"):
     """summaries: evaluate.py summary dicts. Returns (per-start rows, per-case pooled dict); each case's DR
@@ -83,10 +86,7 @@ def main():
         doc = dict(what="DR pooled over independent starts (benchmarks/pool_members.py)",
                    sources=a.summaries, starts=rows, pooled=pooled)
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-        tmp = a.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(doc, f, indent=1)
-        os.replace(tmp, a.out)
+        S.write_json(a.out, doc, indent=1)   # atomic; a single start's NaN s.e. becomes null
 
 
 if __name__ == "__main__":
