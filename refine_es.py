@@ -16,6 +16,7 @@ Launch:
     torchrun --nnodes 2 --nproc_per_node 8 --rdzv_backend c10d --rdzv_endpoint HOST:29500 \\
         refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt          # 2 nodes
     python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt --resume      # continue after a kill
+    python refine_es.py --preset paper --resume --time-budget 520    # stop cleanly at the generation that fits
     python refine_es.py --preset paper --warm-start runs/mfu_marl/policy.pt --overwrite   # start afresh
     python refine_es.py --help                            # every flag
 The warm start is pretrain_marl.py's policy (runs/mfu_marl/policy.pt after README step 2); without
@@ -54,6 +55,7 @@ import policy as P
 import solver as S
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
+T_START = time.perf_counter()                            # --time-budget counts the set-up too
 
 
 num = S.number
@@ -81,6 +83,9 @@ class Args:
     overwrite: bool = S.option(False, "start afresh in a run folder that holds a previous run, removing its files")
     allow_pickle: bool = S.option(False, "load checkpoints that need arbitrary unpickling (only for files you trust)")
     compile_cache: str = S.option("", S.COMPILE_CACHE_HELP + "; under torchrun rank 0 writes it")
+    time_budget: float = S.option(0.0, "seconds this invocation may run (0 = no limit): after each generation it stops "
+                                  "if the next one (timed as the last) would not end within them, its state written; "
+                                  "--resume goes on. At least one generation is run", type=num(float, lo=0))
     # --- grid (0 / -1 keep the preset's) -------------------------------------------------------------
     nx: int = S.option(0, "override the preset's streamwise cells (0 keeps it)", type=num(int, lo=4, keep=0))
     ny: int = S.option(0, "override the preset's spanwise cells (0 keeps it)", type=num(int, lo=4, keep=0))
@@ -572,8 +577,12 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, init, net, warm_met
 
     from tqdm import tqdm
     evaluators = {}
+    stopped = False
     for gi in range(gen0, a.generations):
         gen = gi + 1
+        if a.time_budget and gi > gen0 and out_of_time(a.time_budget, hist[-1]["seconds"], world, device):
+            stopped = True
+            break
         t0 = time.time()
         m = mean.detach().clone()
         xis = [noise(a.seed, gi, k, d) for k in range(a.pairs)]
@@ -605,9 +614,23 @@ def _refine(a, cfg, preset, why, rank, world, device, dtype, init, net, warm_met
         log(f"generation {gen}: best fitness {h['best_fitness']:.4f}, mean DR {h['mean_dr']:.4f}, "
             f"mean penalty {h['mean_penalty']:.4f}, {h['n_flagged']} flagged, {h['seconds']:.1f} s "
             f"({h['sec_per_actuation']:.3f} s per actuation of all {len(mine)} candidates)")
+    if stopped:
+        log(f"stopped by --time-budget {a.time_budget:g} s after generation {hist[-1]['generation']} "
+            f"of {a.generations}; continue with the same command and --resume")
     if rank == 0:
         report(out, a, preset, cfg, init_path, log)
     return 0
+
+
+def out_of_time(budget: float, last_seconds: float, world: int, device) -> bool:
+    """Whether another generation, timed as the last one (plus the writes), would overrun the budget.
+    Rank 0 decides for all ranks, so every rank stops after the same generation."""
+    late = time.perf_counter() - T_START + 1.1 * last_seconds + 10 > budget
+    if world > 1:
+        flag = torch.tensor([float(late)], device=device)
+        dist.broadcast(flag, 0)
+        late = bool(flag.item())
+    return late
 
 
 def report(out, a, preset, cfg, init_path, log):

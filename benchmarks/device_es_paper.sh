@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # One resumable job of the paper-domain refinement on a GPU machine, its files copied to $OUT (8 at most).
 #   GENS=2 bash benchmarks/device_es_paper.sh      # two more generations (3.7 min each on one H100)
+#   GENS=2 DEADLINE=$(( $(date +%s) + 585 )) bash benchmarks/device_es_paper.sh   # refine_es.py --time-budget:
+#        # it stops after the last generation that ends by DEADLINE - MARGIN (default 25 s), its state written
+#   bash benchmarks/keep_es_chunk.sh FOLDER        # then: what came back, kept in results/paper/es/
 # A fresh machine first makes runs/fields/paper_field.h5 (benchmarks/make_paper_field.py, ~2 min) and
 # restores the ES state committed in results/paper/es/; refine_es.py compares that field's checksum with
 # the state's and re-measures the uncontrolled reference if it differs.
@@ -11,6 +14,9 @@ POLICY=${POLICY:-policies/gru_marl_mfu.pt}; FIELD=runs/fields/paper_field.h5
 CACHE=${CACHE:-runs/compile_cache.bin}   # torch.compile's portable cache (carry it): a fresh machine compiles less
 OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN" runs/fields
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
+if [ ! -f "$CACHE" ] && [ -f "$CACHE.gz" ]; then   # carried from the machine before
+  gzip -dc "$CACHE.gz" > "$CACHE.part" && mv "$CACHE.part" "$CACHE" && echo "compile cache unpacked from $CACHE.gz"
+fi
 if [ ! -f "$FIELD" ]; then
   python benchmarks/make_paper_field.py --preset "$PRESET" --time "${FIELD_TIME:-300}" ${FIELD_ARGS:-} > runs/fields/paper_field.log 2>&1 || { tail runs/fields/paper_field.log; exit 1; }
   tail -1 runs/fields/paper_field.log
@@ -29,12 +35,15 @@ if [ -f "runs/$RUN/es_state.pt" ]; then
 fi
 TOTAL=$(( DONE + GENS )); [ "$TOTAL" -gt "${MAX_GENS:-8}" ] && TOTAL=${MAX_GENS:-8}
 echo "generations done: $DONE; running to $TOTAL"
+if [ -n "${DEADLINE:-}" ]; then   # DEADLINE: epoch seconds by which refine_es.py must have ended
+  LIMIT=$(( DEADLINE - $(date +%s) )); ARGS="$ARGS --time-budget $(( LIMIT - ${MARGIN:-25} ))"
+  echo "refinement: budget $(( LIMIT - ${MARGIN:-25} )) s, hard stop $LIMIT s"
+fi
 timeout -s INT "${LIMIT:-540}" python refine_es.py --preset "$PRESET" --init "$FIELD" --warm-start "$POLICY" \
   --run-name "$RUN" --generations "$TOTAL" --compile-cache "$CACHE" $ARGS ${EXTRA:-} > "$OUT/es.log" 2>&1; rc=$?
 tr '\r' '\n' < "$OUT/es.log" | grep -v -E "it/s|s/it|act/s" | tail -25
 for f in es_state.pt es_log.jsonl es_summary.json es_curve.png policy_deployed.pt policy_mean.pt; do
   cp "runs/$RUN/$f" "$OUT/" 2>/dev/null
 done
-[ "$(ls "$OUT" | wc -l)" -lt 8 ] && cp "$CACHE" "$OUT/compile_cache.bin" 2>/dev/null
 ls -la "$OUT"
 exit $rc

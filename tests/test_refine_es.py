@@ -122,6 +122,22 @@ def test_outputs_and_resume_after_kill_equals_uninterrupted(tiny_field):
     assert a == b
 
 
+def test_time_budget_stops_after_a_generation_and_resume_equals_uninterrupted(tiny_field):
+    """--time-budget ends an invocation cleanly at a generation boundary (exit 0, state written);
+    --resume then finishes the same schedule to the bit."""
+    d = tiny_field
+    r = run(es_cmd(d, "budget", "--time-budget", "0.001", gens=3), d)
+    assert "stopped by --time-budget 0.001 s after generation 1 of 3" in r.stdout, r.stdout[-2000:]
+    assert torch.load(d / "runs" / "budget" / "es_state.pt", weights_only=True)["generation"] == 1
+    run(es_cmd(d, "budget", "--resume", gens=3), d)
+    if not (d / "runs" / "full" / "es_state.pt").is_file():
+        run(es_cmd(d, "full", gens=3), d)
+    assert torch.equal(final_mean(d, "budget"), final_mean(d, "full"))
+    a = [json.loads(x) for x in open(d / "runs" / "budget" / "es_log.jsonl")]
+    b = [json.loads(x) for x in open(d / "runs" / "full" / "es_log.jsonl")]
+    assert a == b
+
+
 def test_two_process_gloo_equals_one_process(tiny_field):
     d = tiny_field
     # float64: a rank's batch of 2 and one batch of 4 then agree to round-off
