@@ -14,6 +14,13 @@ DR of the pooled means, 1 - mean(dp/dx of the case) / mean(dp/dx uncontrolled), 
 both, and the DR minus opposition's (--against) start by start: both read against the same
 uncontrolled flow, so that flow's own fluctuation cancels from the difference (to first order).
 Written as JSON (--out) and printed as a markdown table.
+
+--cases-from takes the cases a summary lacks (e.g. opposition) from another run of the same start, only
+where that run's uncontrolled flow is the same trajectory (the same mean dp/dx to --same-tol): the
+evaluations are deterministic, so a case need not be run again beside every new policy.
+
+    python benchmarks/pool_members.py runs/eval_final_m*/summary.json \
+        --cases-from results/pretrain/mfu_marl/eval_ep12_members/m*_summary.json --out ...
 """
 import argparse
 import json
@@ -23,6 +30,25 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import solver as S  # noqa: E402
+
+
+def borrow(summaries, donors, tol=1e-9):
+    """Each summary's missing cases copied from the donor of the same start (marked borrowed_from), after
+    checking that both uncontrolled flows have the same mean dp/dx (relative tol): the same trajectory."""
+    by_member = {d["config"].get("init_member"): d for d in donors}
+    for s in summaries:
+        m = s["config"].get("init_member")
+        d = by_member.get(m)
+        if d is None:
+            raise ValueError(f"--cases-from: no summary of start (member) {m}")
+        a, b = (x["cases"].get("noctrl", {}).get("dpdx_mean") for x in (s, d))
+        if a is None or b is None or abs(a - b) > tol * abs(a):
+            raise ValueError(f"member {m}: uncontrolled mean dp/dx {a} in {s.get('run')}, {b} in {d.get('run')}: "
+                             "not the same trajectory, so its cases cannot be borrowed")
+        for k, v in d["cases"].items():
+            if k not in s["cases"]:
+                s["cases"][k] = {**v, "borrowed_from": d.get("run")}
+    return summaries
 
 
 def pool(summaries, against="opposition"):
@@ -64,12 +90,22 @@ def main():
     ap.add_argument("summaries", nargs="+", help="evaluate.py summary.json files, one per start")
     ap.add_argument("--out", default="", help="JSON file for the pooled result (written atomically)")
     ap.add_argument("--against", default="opposition", help="the case each DR is also compared with, start by start")
+    ap.add_argument("--cases-from", nargs="+", default=[], metavar="SUMMARY",
+                    help="summaries of other runs of the same starts: cases missing above are taken from them "
+                         "where their uncontrolled flow is the same trajectory")
+    ap.add_argument("--same-tol", type=float, default=1e-9,
+                    help="relative difference of the uncontrolled mean dp/dx allowed for --cases-from")
     a = ap.parse_args()
     try:
-        summaries = []
-        for p in a.summaries:
-            with open(p) as f:
-                summaries.append(json.load(f))
+        def read(paths):
+            out = []
+            for p in paths:
+                with open(p) as f:
+                    out.append(json.load(f))
+            return out
+        summaries = read(a.summaries)
+        if a.cases_from:
+            borrow(summaries, read(a.cases_from), a.same_tol)
         rows, pooled = pool(summaries, a.against)
     except (OSError, ValueError, KeyError, json.JSONDecodeError) as e:
         sys.exit(f"pool_members.py: error: {e}")
@@ -84,7 +120,7 @@ def main():
               + ", ".join(f"{100 * x:.1f}" for x in v["dr_per_start"]) + " |")
     if a.out:
         doc = dict(what="DR pooled over independent starts (benchmarks/pool_members.py)",
-                   sources=a.summaries, starts=rows, pooled=pooled)
+                   sources=a.summaries, cases_from=a.cases_from, starts=rows, pooled=pooled)
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         S.write_json(a.out, doc, indent=1)   # atomic; a single start's NaN s.e. becomes null
 

@@ -488,3 +488,13 @@ def test_pool_members_reads_each_start_against_its_own_reference(tmp_path):
     p = subprocess.run([sys.executable, str(root / "benchmarks" / "pool_members.py"), *map(str, paths), "--out", str(out)],
                        capture_output=True, text=True)
     assert p.returncode != 0 and "no uncontrolled case" in p.stderr and not out.exists()
+    # a case borrowed from another run of the same start, only if its uncontrolled flow is the same one
+    donor = summary(0, -0.004, -0.0032)
+    donor["cases"]["opposition"] = donor["cases"].pop("gru_marl")
+    mine = pool_members.borrow([summary(0, -0.004, -0.003)], [donor])
+    assert mine[0]["cases"]["opposition"]["borrowed_from"] == "m0"
+    assert mine[0]["cases"]["gru_marl"]["dpdx_mean"] == -0.003          # its own cases are kept
+    with pytest.raises(ValueError, match="not the same trajectory"):
+        pool_members.borrow([summary(0, -0.0041, -0.003)], [donor])
+    with pytest.raises(ValueError, match="no summary of start"):
+        pool_members.borrow([summary(1, -0.004, -0.003)], [donor])
