@@ -150,6 +150,15 @@ def test_two_process_gloo_equals_one_process(tiny_field):
     assert max(abs(x - y) for x, y in zip(f1, f2)) < 1e-10
 
 
+def test_time_budget_under_torchrun_stops_every_rank_after_the_same_generation(tiny_field):
+    """Rank 0 decides for all: two gloo ranks stop together (no rank left waiting in a collective)."""
+    d = tiny_field
+    r = run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29578",
+             *es_cmd(d, "two_budget", "--time-budget", "0.001")[1:]], d)
+    assert "stopped by --time-budget 0.001 s after generation 1 of 2" in r.stdout, r.stdout[-2000:]
+    assert torch.load(d / "runs" / "two_budget" / "es_state.pt", weights_only=True)["generation"] == 1
+
+
 def test_nan_candidate_gets_worst_rank_and_run_goes_on(tiny_field, monkeypatch, capsys):
     d = tiny_field
     monkeypatch.chdir(d)
