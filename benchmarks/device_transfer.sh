@@ -9,8 +9,8 @@
 #    uncontrolled spin-up, seed 0; deterministic, so a fresh machine makes it again rather than carry 105 MB);
 #    kept in runs/fields/ while the machine stays up;
 # 2. evaluate.py --preset paper: noctrl, opposition and the actor, settle 8 intervals, WINDOW t.u. each.
-# To $OUT: the evaluation's summary and DR table, the field's spin-up record, the logs
-# (analyze.py makes the figures and the other tables from the summary here).
+# To $OUT: the evaluation's summary and DR table, its stats_<case>.h5 (~7 MB each on the paper grid), the
+# field's spin-up record, the logs (analyze.py makes the figures and the other tables from them).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/out}; mkdir -p "$OUT"
@@ -30,5 +30,5 @@ timeout "${EVAL_LIMIT:-300}" python evaluate.py --preset "${PRESET:-paper}" --in
   --cases noctrl,opposition,gru_marl --window-learnt "$WINDOW" --window-baseline "$WINDOW" --run-name "$NAME" \
   --overwrite --no-progress ${EXTRA:-} > "$OUT/eval.log" 2>&1
 echo "eval rc=$? after $(( $(date +%s) - T1 )) s"; tail -12 "$OUT/eval.log"
-cp "runs/$NAME/summary.json" "runs/$NAME/tab_dr.md" "$OUT/" 2>/dev/null
+cp "runs/$NAME/summary.json" "runs/$NAME/tab_dr.md" "runs/$NAME"/stats_*.h5 "$OUT/" 2>/dev/null   # 8 files
 ls -la "$OUT"
