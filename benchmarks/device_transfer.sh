@@ -9,7 +9,7 @@
 #    uncontrolled spin-up, seed 0; deterministic, so a fresh machine makes it again rather than carry 105 MB);
 #    kept in runs/fields/ while the machine stays up;
 # 2. evaluate.py --preset paper: noctrl, opposition and the actor, settle 8 intervals, WINDOW t.u. each.
-# To $OUT: the evaluation's summary and DR table, its stats_<case>.h5 (~7 MB each on the paper grid), the
+# To $OUT: the evaluation's summary and DR table, its stats_<case>.h5 (about 6.5 MB each on the paper grid, from the layout: 4 snapshots of 3 float64 planes), the
 # field's spin-up record, the logs (analyze.py makes the figures and the other tables from them).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
