@@ -4,6 +4,8 @@
 #   GENS=2 DEADLINE=$(( $(date +%s) + 585 )) bash benchmarks/device_es_paper.sh   # refine_es.py --time-budget:
 #        # it stops after the last generation that ends by DEADLINE - MARGIN (default 25 s), its state written
 #   bash benchmarks/keep_es_chunk.sh FOLDER        # then: what came back, kept in results/paper/es/
+#   PRESET=demo FIELD_ARGS="--preset demo --bank data/demo_field.h5 --tile 1 1 --time 1 --device cpu" GENS=1 \
+#     EXTRA="--device cpu --pairs 1 --settle 1 --score 2 --steps-per-actuation 5" bash ...   # a CPU check
 # A fresh machine first makes runs/fields/paper_field.h5 (benchmarks/make_paper_field.py, ~2 min) and
 # restores the ES state committed in results/paper/es/; refine_es.py compares that field's checksum with
 # the state's and re-measures the uncontrolled reference if it differs.
@@ -17,9 +19,9 @@ nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader
 if [ ! -f "$CACHE" ] && [ -f "$CACHE.gz" ]; then   # carried from the machine before
   gzip -dc "$CACHE.gz" > "$CACHE.part" && mv "$CACHE.part" "$CACHE" && echo "compile cache unpacked from $CACHE.gz"
 fi
+. benchmarks/paper_field.sh
 if [ ! -f "$FIELD" ]; then
-  python benchmarks/make_paper_field.py --preset "$PRESET" --time "${FIELD_TIME:-300}" ${FIELD_ARGS:-} > runs/fields/paper_field.log 2>&1 || { tail runs/fields/paper_field.log; exit 1; }
-  tail -1 runs/fields/paper_field.log
+  make_field "$FIELD" runs/fields/paper_field.log || exit 1
   # the spin-up's second half is the uncontrolled paper-domain validation against MKM (PNG, JSON, CSV)
   mkdir -p runs/fields/valid && cp runs/fields/paper_field.json runs/fields/valid/ \
     && python benchmarks/compare_mkm.py runs/fields/paper_stats --out runs/fields/valid/paper > /dev/null \

@@ -16,11 +16,10 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/out}; R=$OUT/r; mkdir -p $R runs/fields
 FIELD=${INIT:-runs/fields/paper_field.h5}
+. benchmarks/paper_field.sh
 if [ ! -f "$FIELD" ]; then
-  T0=$(date +%s)
-  python benchmarks/make_paper_field.py --time 300 --seed 0 --out "$FIELD" --stats runs/fields/paper_stats \
-    > runs/fields/paper_field.log 2>&1 || { tail -3 runs/fields/paper_field.log; exit 1; }
-  echo "field made in $(( $(date +%s) - T0 )) s"; cp "${FIELD%.h5}.json" $R/paper_field.json 2>/dev/null
+  make_field "$FIELD" runs/fields/paper_field.log || exit 1
+  cp "${FIELD%.h5}.json" $R/paper_field.json 2>/dev/null
 fi
 if [ -n "${TIMING:-}" ]; then
   # made once: a resumed evaluation refuses a policy file that changed

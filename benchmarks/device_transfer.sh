@@ -9,21 +9,17 @@
 #    uncontrolled spin-up, seed 0; deterministic, so a fresh machine makes it again rather than carry 105 MB);
 #    kept in runs/fields/ while the machine stays up;
 # 2. evaluate.py --preset paper: noctrl, opposition and the actor, settle 8 intervals, WINDOW t.u. each.
-# To $OUT: the evaluation's summary and DR table, its stats_<case>.h5 (about 6.5 MB each on the paper grid, from the layout: 4 snapshots of 3 float64 planes), the
-# field's spin-up record, the logs (analyze.py makes the figures and the other tables from them).
+# To $OUT: the evaluation's summary and DR table, its stats_<case>.h5 (about 6.5 MB each on the paper
+# grid, from their layout: 4 snapshots of 3 float64 planes), the field's spin-up record, the logs
+# (analyze.py makes the figures and the other tables from them).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/out}; mkdir -p "$OUT"
 POLICY=${POLICY:-policies/gru_marl_mfu.pt}; [ -f "$POLICY" ] || POLICY=results/pretrain/mfu_marl/policy.pt
 WINDOW=${WINDOW:-100}; NAME=${RUN:-eval_paper_transfer}; FIELD=${FIELD:-runs/fields/paper_field.h5}
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv,noheader 2>/dev/null
-T0=$(date +%s)
-if [ ! -f "$FIELD" ]; then
-  mkdir -p "$(dirname "$FIELD")"
-  timeout "${FIELD_LIMIT:-240}" python benchmarks/make_paper_field.py ${FIELD_ARGS:---time 300} --seed 0 \
-    --out "$FIELD" --stats "$(dirname "$FIELD")/paper_stats" > "$OUT/field.log" 2>&1; echo "field rc=$? after $(( $(date +%s) - T0 )) s"; tail -3 "$OUT/field.log"
-fi
-[ -f "$FIELD" ] || { echo "device_transfer.sh: error: no $FIELD" >&2; exit 2; }
+. benchmarks/paper_field.sh
+make_field "$FIELD" "$OUT/field.log" || exit 2
 cp "${FIELD%.h5}.json" "$OUT/paper_field.json" 2>/dev/null
 T1=$(date +%s)
 timeout "${EVAL_LIMIT:-300}" python evaluate.py --preset "${PRESET:-paper}" --init "$FIELD" --spinup-time 0 --gru-marl "$POLICY" \
