@@ -33,7 +33,11 @@ es_curve.png, policy checkpoints (mean, best, deployed) and es_state.pt (resume)
 Generations are numbered from 1 in all of them and on the screen. es_state.pt records the
 initial field's content checksum: a run resumed on another field (one regenerated on another
 machine need not be bit-identical) re-measures the uncontrolled reference on it, says so, and
-compares candidates (best, deployed) only among those scored on the current field. A generation in which no
+compares candidates (best, deployed) only among those scored on the current field. The relaminarisation guard gives
+the worst rank to a candidate whose outer-layer u' rms (z >= --guard-z) over the last 10 scored
+actuations falls below --guard-rms of the uncontrolled value, or whose DR there exceeds --guard-dr:
+relaminarisation empties the whole channel, while a working controller quiets only the wall region
+(u' at the sensing plane halves under the shipped actor). A generation in which no
 candidate is valid (every one blew up or tripped the relaminarisation guard) stops the run
 with an error: it has no gradient, and nothing of it is deployed.
 """
@@ -120,11 +124,14 @@ class Args:
     lambda_e: float = S.option(0.1, "weight of the energy penalty <a^2>", type=num(float, lo=0))
     tolerance: float = S.option(0.0005, "deployed vector = lowest penalty among candidates within this of the best "
                                 "fitness of the run", type=num(float, lo=0))
-    guard_rms: float = S.option(0.5, "relaminarisation guard: flag a candidate whose u' rms at z_d over the last 10 "
-                                "scored actuations falls below this fraction of the uncontrolled value",
-                                type=num(float, lo=0))
-    guard_dr: float = S.option(0.6, "... or whose DR over the last 10 scored actuations exceeds this",
-                               type=num(float))
+    guard_rms: float = S.option(0.5, "relaminarisation guard: flag a candidate whose u' rms over the outer layer "
+                                "(z >= --guard-z) over the last 10 scored actuations falls below this fraction of "
+                                "the uncontrolled value", type=num(float, lo=0))
+    guard_z: float = S.option(0.2, "where the guard's outer layer starts, in h (0.2 h: z+ 36 at Re_tau 180); the "
+                              "sensing plane itself is no test, since a good controller halves u' there",
+                              type=num(float, lo=0, hi=0.9))
+    guard_dr: float = S.option(0.6, "... or whose DR over the last 10 scored actuations exceeds this (laminar flow "
+                               "at Re_b 2870: 0.74)", type=num(float))
 
 
 class ESError(Exception):
@@ -191,7 +198,10 @@ class Evaluator:
         B, dev = flow.B, flow.device
         z = lambda: torch.zeros(B, dtype=torch.float64, device=dev)
         acc = dict(dpdx=z(), wall_power=z(), ke_flux=z(), pen_t=z(), pen_s=z(), pen_0=z(), pen_e=z(),
-                   dpdx_last=z(), urms_last=z())
+                   dpdx_last=z(), uout_last=z())
+        k_out = int(np.searchsorted(flow.grid.zc, a.guard_z))      # first cell centre at or above guard_z
+        w_out = torch.as_tensor(flow.grid.dzf[k_out:], dtype=torch.float64, device=dev)
+        w_out = w_out / w_out.sum()
         prev = None
         n_last = min(10, a.score)
         sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -212,7 +222,10 @@ class Evaluator:
                         acc[PEN_KEYS[name]] += term
                 if j >= a.settle + a.score - n_last:
                     acc["dpdx_last"] += log["dpdx"].mean(0)
-                    acc["urms_last"] += flow.detection_plane()[0].double().pow(2).mean((-2, -1)).sqrt()
+                    # u' rms of the outer layer (plane variances, dz-weighted): relaminarisation empties the
+                    # whole channel of turbulence, while a working controller quiets only the wall region
+                    var = flow.u[:, k_out:].var(dim=(-2, -1), unbiased=False).double()
+                    acc["uout_last"] += (var * w_out).sum(-1).sqrt()
             if act is not None:
                 prev = act.double()
             if progress is not None:
@@ -236,10 +249,11 @@ def fitness_from_scores(s: dict, ref: dict, a: Args) -> dict:
     dr = P.drag_reduction(s["dpdx"], ref["dpdx"])
     pen = P.penalty({name: s[k] for name, k in PEN_KEYS.items()}, a.lambda_t, a.lambda_s, a.lambda_0, a.lambda_e)
     net = P.net_saving(P.expenditure(-s["dpdx"], s["wall_power"], 1.0), -ref["dpdx"])
-    guard = ((s["urms_last"] < a.guard_rms * ref["urms_last"])
-             | (P.drag_reduction(s["dpdx_last"], ref["dpdx_last"]) > a.guard_dr))
+    dr_last = P.drag_reduction(s["dpdx_last"], ref["dpdx_last"])
+    uout_ratio = s["uout_last"] / ref["uout_last"]
+    guard = (uout_ratio < a.guard_rms) | (dr_last > a.guard_dr)
     fit = dr - pen if a.objective == "dr" else net
-    return dict(fitness=fit, dr=dr, penalty=pen, net_saving=net, guard=guard,
+    return dict(fitness=fit, dr=dr, penalty=pen, net_saving=net, guard=guard, dr_last=dr_last, uout_ratio=uout_ratio,
                 **{k: s[k] for k in ("pen_t", "pen_s", "pen_0", "pen_e", "wall_power", "ke_flux")},
                 healthy=s["healthy"], bad_time=s["bad_time"])
 
@@ -302,7 +316,8 @@ ES_OUTPUTS = ("es_state.pt", "es_state.pt.tmp", "es_log.jsonl", "es_summary.json
 STATE_KEYS = ("mean", "adam", "history", "records", "means", "ref", "generation")
 # settings a resumed run must share with the run it continues (--generations may grow)
 SAME_ON_RESUME = ("pairs", "sigma", "lr", "l2", "seed", "objective", "settle", "score", "steps_per_actuation",
-                  "lambda_t", "lambda_s", "lambda_0", "lambda_e", "reset_every", "nx", "ny", "nz", "det_index", "dtype")
+                  "lambda_t", "lambda_s", "lambda_0", "lambda_e", "reset_every", "nx", "ny", "nz", "det_index", "dtype",
+                  "guard_rms", "guard_z", "guard_dr")
 # settings of es_state.pt files written before the flags were renamed: old name -> new name
 OLD_NAMES = dict(name="run_name", steps_per_action="steps_per_actuation", lam_t="lambda_t", lam_s="lambda_s",
                  lam_0="lambda_0", lam_e="lambda_e")
@@ -334,6 +349,9 @@ def load_es_state(path: str, a: Args, d: int) -> dict:
     if not isinstance(g, int) or g < 0 or len(st["means"]) != g or len(st["history"]) != g:
         raise ESError(f"{path}: inconsistent state (generation {g}, {len(st['means'])} means, "
                       f"{len(st['history'])} history entries)")
+    if not isinstance(st["ref"], dict) or "uout_last" not in st["ref"]:
+        raise ESError(f"{path} was made with the sensing-plane relaminarisation guard (u' rms at z_d), which "
+                      "flagged controllers that only quiet the wall region; start another --run-name")
     saved = saved_settings(st)
     diff = [f"--{k.replace('_', '-')} {saved[k]} (given {getattr(a, k)})" for k in SAME_ON_RESUME
             if k in saved and saved[k] != getattr(a, k)]
@@ -451,7 +469,7 @@ def run(a: Args, argv=None) -> int:
 
 
 COLS = ("fitness", "dr", "penalty", "net_saving", "guard", "healthy", "pen_t", "pen_s", "pen_0",
-        "pen_e", "wall_power", "ke_flux", "bad_time")      # one row of a generation's fitness table
+        "pen_e", "wall_power", "ke_flux", "bad_time", "dr_last", "uout_ratio")   # one row of a generation's table
 
 
 def restore(st, mean, opt, state_path, log):
@@ -494,15 +512,15 @@ def measure_reference(cfg, fields, a, device, dtype, rank, world, log) -> dict:
         ev = Evaluator(cfg, fields, 1, a, device, dtype)
         refsc = ev.episode(P.ZeroController())
         del ev
-        vec = torch.stack([refsc["dpdx"][0], refsc["dpdx_last"][0], refsc["urms_last"][0]])
+        vec = torch.stack([refsc["dpdx"][0], refsc["dpdx_last"][0], refsc["uout_last"][0]])
     if world > 1:
         dist.broadcast(vec, 0)
-    ref = dict(dpdx=float(vec[0]), dpdx_last=float(vec[1]), urms_last=float(vec[2]))
+    ref = dict(dpdx=float(vec[0]), dpdx_last=float(vec[1]), uout_last=float(vec[2]))
     if not all(math.isfinite(v) for v in ref.values()) or ref["dpdx"] >= 0:
         raise ESError(f"the uncontrolled reference episode is not a turbulent channel (dp/dx = {ref['dpdx']:.3g}): "
                       "check the initial field")
     log(f"reference (uncontrolled, same initial field and window): dpdx = {ref['dpdx']:.6f}, "
-        f"u' rms at z_d = {ref['urms_last']:.4f} ({time.time() - t0:.1f} s)")
+        f"u' rms of the outer layer z >= {a.guard_z:g} = {ref['uout_last']:.4f} ({time.time() - t0:.1f} s)")
     return ref
 
 
@@ -540,7 +558,9 @@ def rank_fitness(table, gen, tag, gi, state_path, log):
             when = f" at t = {r['bad_time']:.2f} of its episode" if math.isfinite(r["bad_time"]) else ""
             log(f"  candidate {r['index']} of generation {gen}: NaN or CFL blow-up{when}, given the worst rank")
         elif r["guard"]:
-            log(f"  candidate {r['index']} of generation {gen}: relaminarisation guard, given the worst rank")
+            log(f"  candidate {r['index']} of generation {gen}: relaminarisation guard (outer-layer u' rms "
+                f"{r['uout_ratio']:.2f} of uncontrolled, DR of the last 10 actuations {100 * r['dr_last']:.1f} %), "
+                "given the worst rank")
     ok = [r for r in rec if r["healthy"] and not r["guard"] and math.isfinite(r["fitness"])]
     if not ok:
         kept = f"{state_path} still holds generation {gi}" if gi else "nothing was saved"

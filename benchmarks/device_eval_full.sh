@@ -11,7 +11,7 @@
 # seconds), checkpoints (SIGTERM from timeout), and the next call continues with the same command
 # on the same warm machine (the checkpoint is too large to carry back).
 # A machine without runs/fields/paper_field.h5 first makes it (benchmarks/make_paper_field.py,
-# 300 t.u., ~145 s on one H100; deterministic from the shipped mfu bank).
+# 300 t.u., ~145 s on one H100; the same flow statistically, not bit for bit).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/out}; R=$OUT/r; mkdir -p $R runs/fields

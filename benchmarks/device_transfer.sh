@@ -6,7 +6,7 @@
 #   PRESET=demo FIELD_ARGS="--preset demo --bank data/demo_field.h5 --tile 1 1 --time 2" WINDOW=1 \
 #     EXTRA="--device cpu" bash benchmarks/device_transfer.sh      # a check of the commands on a CPU
 # 1. the paper-domain field, made from the shipped mfu bank (benchmarks/make_paper_field.py, 300 t.u. of
-#    uncontrolled spin-up, seed 0; deterministic, so a fresh machine makes it again rather than carry 105 MB);
+#    uncontrolled spin-up, seed 0; a fresh machine makes it again, statistically the same, rather than carry 105 MB);
 #    kept in runs/fields/ while the machine stays up;
 # 2. evaluate.py --preset paper: noctrl, opposition and the actor, settle 8 intervals, WINDOW t.u. each.
 # To $OUT: the evaluation's summary and DR table, its stats_<case>.h5 (about 6.5 MB each on the paper

@@ -11,10 +11,11 @@ print(f\"es_state.pt: generation {s['generation']}\")" "$SRC/es_state.pt"
 for f in es_state.pt es_log.jsonl es_summary.json es_curve.png policy_deployed.pt policy_mean.pt; do
   [ -f "$SRC/$f" ] && install -m 644 "$SRC/$f" "$KEEP/$f"   # writable copies of read-only returns
 done
-# the console log without the progress bars
-[ -f "$SRC/es.log" ] && tr '\r' '\n' < "$SRC/es.log" | grep -v -E "act/s|it/s|s/it" | grep -v '^\s*$' > "$KEEP/es.log"
+# the console log without the progress bars, appended: each job's output follows the last one's
+[ -f "$SRC/es.log" ] && tr '\r' '\n' < "$SRC/es.log" | grep -v -E "act/s|it/s|s/it" | grep -v '^\s*$' >> "$KEEP/es.log"
 # the paper field's uncontrolled validation against MKM (made by a fresh machine's field spin-up)
 if [ -f "$SRC/paper_field.tgz" ]; then
-  mkdir -p "$KEEP/field" && tar xzf "$SRC/paper_field.tgz" -C "$KEEP/field" && echo "field record: $KEEP/field"
+  mkdir -p results/paper/field && tar xzf "$SRC/paper_field.tgz" -C results/paper/field \
+    && echo "field record: results/paper/field (its README names the field's checksum: update it if it changed)"
 fi
 ls -la "$KEEP"

@@ -9,6 +9,7 @@ import time
 import pytest
 import torch
 
+import policy as P
 import refine_es as R
 import solver as S
 from side_by_side import side_by_side
@@ -354,3 +355,44 @@ def test_ctrl_c_is_one_line_and_status_130(tiny_field):
     assert p.returncode == 130, err[-2000:]
     lines = [x for x in err.splitlines() if x.strip() and not x.startswith("gen ")]
     assert lines[-1].startswith("interrupted: es_state.pt") and "Traceback" not in err, err[-2000:]
+
+
+def test_relaminarisation_guard_flags_an_emptied_channel_not_a_quiet_wall(tiny_field):
+    """A working controller quiets the wall region (the shipped actor halves u' rms at the sensing
+    plane on the mfu without relaminarising), so the guard reads the outer layer. Three members from
+    one field, uncontrolled: as it is (the reference), its fluctuations x0.2 everywhere (heading for
+    laminar: flagged), and x0.2 only below --guard-z, where the sensing plane lies (not flagged)."""
+    a = R.parse_args(["--preset", "demo", "--nx", "16", "--ny", "16", "--nz", "12", "--init", "x.h5",
+                      "--settle", "1", "--score", "2", "--steps-per-actuation", "2", "--device", "cpu"])
+    cfg = S.Config.preset("demo", nx=16, ny=16, nz=12, det_index=5)
+    fld, _ = R.load_init(str(tiny_field / "tiny.h5"), cfg, a)
+    zc = torch.as_tensor(S.Channel(cfg, dtype=torch.float32).grid.zc)
+    k_out = int((zc < a.guard_z).sum())
+    assert cfg.det_index - 1 < k_out                    # the sensing plane is inside the quieted region
+    wall = torch.where(torch.arange(cfg.nz) < k_out, 0.2, 1.0).view(-1, 1, 1)
+    members = {k: [] for k in ("u", "v", "w", "p")}
+    for damp in (torch.ones(cfg.nz, 1, 1), torch.full((cfg.nz, 1, 1), 0.2), wall):
+        for k in ("u", "v", "w"):
+            mean = fld[k].mean(dim=(-2, -1), keepdim=True)
+            members[k].append(mean + damp * (fld[k] - mean))
+        members["p"].append(fld["p"])
+    ev = R.Evaluator(cfg, {k: torch.stack(v) for k, v in members.items()}, 3, a, torch.device("cpu"), torch.float32)
+    sc = ev.episode(P.ZeroController())
+    u_det = ev.flow.detection_plane()[0].pow(2).mean((-2, -1)).sqrt()
+    ref = dict(dpdx=float(sc["dpdx"][0]), dpdx_last=float(sc["dpdx_last"][0]), uout_last=float(sc["uout_last"][0]))
+    out = R.fitness_from_scores(sc, {k: torch.tensor(v, dtype=torch.float64) for k, v in ref.items()}, a)
+    assert out["guard"].tolist() == [False, True, False]
+    assert out["uout_ratio"][0] == pytest.approx(1.0) and out["uout_ratio"][1] < 0.3 < 0.8 < out["uout_ratio"][2]
+    assert u_det[2] / u_det[0] < a.guard_rms                # what the sensing-plane guard would have flagged
+
+
+def test_resume_refuses_a_state_of_the_sensing_plane_guard(tiny_field):
+    d = tiny_field
+    run(es_cmd(d, "oldguard", gens=1), d)
+    path = d / "runs" / "oldguard" / "es_state.pt"
+    st = torch.load(path, weights_only=True)
+    st["ref"]["urms_last"] = st["ref"].pop("uout_last")
+    torch.save(st, path)
+    r = subprocess.run(es_cmd(d, "oldguard", "--resume", gens=2), cwd=d, env=ENV, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2 and "sensing-plane relaminarisation guard" in r.stderr, r.stderr
