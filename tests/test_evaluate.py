@@ -498,3 +498,27 @@ def test_pool_members_reads_each_start_against_its_own_reference(tmp_path):
         pool_members.borrow([summary(0, -0.0041, -0.003)], [donor])
     with pytest.raises(ValueError, match="no summary of start"):
         pool_members.borrow([summary(1, -0.004, -0.003)], [donor])
+
+
+def test_pool_tables_means_each_number_over_the_starts(tmp_path):
+    """benchmarks/pool_tables.py: analyze.py's per-case CSV tables averaged over starts with their
+    standard error; a start whose cases differ is a one-line error and nothing is written."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    dirs = []
+    for m, q2 in enumerate((-0.30, -0.32, -0.28)):
+        d = tmp_path / f"m{m}"
+        d.mkdir()
+        (d / "tab_quadrant.csv").write_text(f"case,q1,q2\nnoctrl,0.05,{q2}\ngru_marl,0.03,{q2 / 2}\n")
+        dirs.append(d)
+    out = tmp_path / "pooled.json"
+    cmd = [sys.executable, str(root / "benchmarks" / "pool_tables.py"), *map(str, dirs), "--tables", "tab_quadrant"]
+    p = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    t = json.loads(out.read_text())["tables"]["tab_quadrant"]
+    assert t["noctrl"]["q2"]["mean"] == pytest.approx(-0.30) and t["noctrl"]["q2"]["se"] == pytest.approx(0.02 / 3 ** 0.5)
+    assert t["gru_marl"]["q1"]["se"] == pytest.approx(0, abs=1e-12) and "| gru_marl | +0.030 ± 0.000" in p.stdout
+    (dirs[2] / "tab_quadrant.csv").write_text("case,q1,q2\nnoctrl,0.05,-0.3\n")
+    out.unlink()
+    p = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True)
+    assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "cases" in p.stderr and not out.exists()
