@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
 # One resumable job of the paper-domain refinement on a GPU machine, its files copied to $OUT (8 at most).
-#   GENS=2 bash benchmarks/device_es_paper.sh      # two more generations (3.7 min each on one H100)
+#   GENS=2 bash benchmarks/device_es_paper.sh      # two more generations (168-177 s each on one H100)
 #   GENS=2 DEADLINE=$(( $(date +%s) + 585 )) bash benchmarks/device_es_paper.sh   # refine_es.py --time-budget:
 #        # it stops after the last generation that ends by DEADLINE - MARGIN (default 25 s), its state written
 #   bash benchmarks/keep_es_chunk.sh FOLDER        # then: what came back, kept in results/paper/es/
+#   RUN=es_unreg KEEP=results/paper/es_unreg EXTRA="--objective net_saving" GENS=2 bash ...   # Appendix A;
+#        # then KEEP=results/paper/es_unreg bash benchmarks/keep_es_chunk.sh FOLDER
 #   PRESET=demo FIELD_ARGS="--preset demo --bank data/demo_field.h5 --tile 1 1 --time 1 --device cpu" GENS=1 \
 #     EXTRA="--device cpu --pairs 1 --settle 1 --score 2 --steps-per-actuation 5" bash ...   # a CPU check
-# A fresh machine first makes runs/fields/paper_field.h5 (benchmarks/make_paper_field.py, ~2 min) and
+# A fresh machine first makes runs/fields/paper_field.h5 (benchmarks/make_paper_field.py, ~3 min) and
 # restores the ES state committed in results/paper/es/; refine_es.py compares that field's checksum with
 # the state's and re-measures the uncontrolled reference if it differs.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-RUN=${RUN:-es_paper}; KEEP=results/paper/es; GENS=${GENS:-2}; PRESET=${PRESET:-paper}
+RUN=${RUN:-es_paper}; KEEP=${KEEP:-results/paper/es}; GENS=${GENS:-2}; PRESET=${PRESET:-paper}
 POLICY=${POLICY:-policies/gru_marl_mfu.pt}; FIELD=runs/fields/paper_field.h5
 CACHE=${CACHE:-runs/compile_cache.bin}   # torch.compile's portable cache (carry it): a fresh machine compiles less
 OUT=${OUT:-runs/out}; mkdir -p "$OUT" "runs/$RUN" runs/fields

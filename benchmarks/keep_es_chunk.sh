@@ -2,8 +2,9 @@
 # Copy what one job of benchmarks/device_es_paper.sh brought back (its $OUT folder) into results/paper/es/,
 # so that the next job can resume the refinement on a fresh machine:
 #   bash benchmarks/keep_es_chunk.sh FOLDER
+#   KEEP=results/paper/es_unreg bash benchmarks/keep_es_chunk.sh FOLDER     # another run (Appendix A)
 set -euo pipefail
-SRC=${1:?usage: keep_es_chunk.sh FOLDER}; KEEP=results/paper/es
+SRC=${1:?usage: keep_es_chunk.sh FOLDER}; KEEP=${KEEP:-results/paper/es}
 [ -f "$SRC/es_state.pt" ] || { echo "keep_es_chunk.sh: error: no es_state.pt in $SRC" >&2; exit 2; }
 mkdir -p "$KEEP"
 python -c "import sys, torch; s = torch.load(sys.argv[1], map_location='cpu', weights_only=True); \
