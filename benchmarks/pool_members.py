@@ -51,6 +51,13 @@ def borrow(summaries, donors, tol=1e-9):
     return summaries
 
 
+def mean_se(x):
+    """(mean, standard error of the mean) of a list: spread / sqrt(n), NaN for one value."""
+    n = len(x)
+    m = sum(x) / n
+    return m, (math.sqrt(sum((a - m) ** 2 for a in x) / (n - 1) / n) if n > 1 else float("nan"))
+
+
 def pool(summaries, against="opposition"):
     """summaries: evaluate.py summary dicts. Returns (per-start rows, per-case pooled dict); each case's DR
     minus the --against case's, paired by start, with its standard error, where that case ran."""
@@ -71,17 +78,13 @@ def pool(summaries, against="opposition"):
     ref = sum(r["noctrl"]["dpdx"] for r in rows) / n
     for k in cases:
         dr = [r[k]["dr"] for r in rows]
-        mean = sum(dr) / n
-        se = math.sqrt(sum((x - mean) ** 2 for x in dr) / (n - 1) / n) if n > 1 else float("nan")
+        mean, se = mean_se(dr)
         out[k] = dict(dr_mean=mean, dr_se_over_starts=se, dr_of_pooled_means=1 - sum(r[k]["dpdx"] for r in rows) / n / ref,
                       net_saving_mean=sum(r[k]["net_saving"] for r in rows) / n, dr_per_start=dr, n=n)
     if against in out:   # paired by start: the same uncontrolled trajectory under both cases
         for k in out:
             d = [a - b for a, b in zip(out[k]["dr_per_start"], out[against]["dr_per_start"])]
-            m = sum(d) / n
-            out[k][f"dr_minus_{against}"] = m
-            out[k][f"dr_minus_{against}_se"] = (math.sqrt(sum((x - m) ** 2 for x in d) / (n - 1) / n) if n > 1
-                                                else float("nan"))
+            out[k][f"dr_minus_{against}"], out[k][f"dr_minus_{against}_se"] = mean_se(d)
     return rows, out
 
 

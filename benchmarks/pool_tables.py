@@ -9,12 +9,12 @@ an error rather than a mean over fewer starts.
 """
 import argparse
 import csv
-import math
 import os
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import solver as S  # noqa: E402
+from pool_members import mean_se  # noqa: E402
 
 
 def pool_table(folders, name):
@@ -35,15 +35,8 @@ def pool_table(folders, name):
             raise ValueError(f"{path}: cases {sorted(cases)}, the first folder has {sorted(per)}")
         for k, v in cases.items():
             per.setdefault(k, []).append(v)
-    n, out = len(folders), {}
-    for case, vals in per.items():
-        out[case] = {}
-        for j, col in enumerate(cols):
-            x = [v[j] for v in vals]
-            m = sum(x) / n
-            se = math.sqrt(sum((a - m) ** 2 for a in x) / (n - 1) / n) if n > 1 else float("nan")
-            out[case][col] = (m, se)
-    return cols, out
+    return cols, {case: {col: mean_se([v[j] for v in vals]) for j, col in enumerate(cols)}
+                  for case, vals in per.items()}
 
 
 def main():
