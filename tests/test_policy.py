@@ -138,6 +138,25 @@ def test_translation_equivariance():
         torch.testing.assert_close(ww_r, torch.roll(ww, cells, (-2, -1)), rtol=0, atol=1e-12)
 
 
+def test_a_tiled_field_gets_the_tiled_actions():
+    """The controller on a box 4 x 4 times larger (the mfu -> paper-domain transfer) sees a periodic
+    tiling of the small box's inputs as the small box itself: every patch, its hidden state and the
+    wall field repeat, over several actuations, in the population path too."""
+    net = perturbed_net()
+    ny, nx = 16, 20
+    small, big = policy.GRUController(net, 1, (ny, nx)), policy.GRUController(net, 1, (4 * ny, 4 * nx))
+    pop = policy.GRUController(torch.stack([policy.get_flat(net)] * 2), 2, (4 * ny, 4 * nx))
+    for t in range(4):
+        u, w = fields(1, ny, nx, seed=t)
+        ww, a = small.act(u, w)
+        ww_b, a_b = big.act(u.repeat(1, 4, 4), w.repeat(1, 4, 4))
+        ww_p, a_p = pop.act(u.repeat(2, 4, 4), w.repeat(2, 4, 4))
+        assert a.std() > 0.05
+        torch.testing.assert_close(a_b, a.repeat(1, 4, 4), rtol=0, atol=1e-12)
+        torch.testing.assert_close(ww_b, ww.repeat(1, 4, 4), rtol=0, atol=1e-12)
+        torch.testing.assert_close(a_p, a.repeat(2, 4, 4), rtol=0, atol=1e-10)
+
+
 @pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
 def test_population_matches_candidates_one_by_one(dtype, atol):
     B, ny, nx = 3, 16, 20
