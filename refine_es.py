@@ -187,6 +187,10 @@ class Evaluator:
         self.cfg, self.a, self.fields = cfg, a, init_fields
         self.flow = S.Channel(cfg, batch=batch, device=device, dtype=dtype)
         self.grid = (cfg.ny, cfg.nx)
+        # the guard's outer layer: cells from the first centre at or above guard_z, weighted by dz
+        self.k_out = int(np.searchsorted(self.flow.grid.zc, a.guard_z))
+        w = torch.as_tensor(self.flow.grid.dzf[self.k_out:], dtype=torch.float64, device=self.flow.device)
+        self.w_out = w / w.sum()
 
     def episode(self, ctrl, progress=None) -> dict:
         """Scores of each member over the scored window (dict of (B,) float64 tensors)."""
@@ -199,9 +203,6 @@ class Evaluator:
         z = lambda: torch.zeros(B, dtype=torch.float64, device=dev)
         acc = dict(dpdx=z(), wall_power=z(), ke_flux=z(), pen_t=z(), pen_s=z(), pen_0=z(), pen_e=z(),
                    dpdx_last=z(), uout_last=z())
-        k_out = int(np.searchsorted(flow.grid.zc, a.guard_z))      # first cell centre at or above guard_z
-        w_out = torch.as_tensor(flow.grid.dzf[k_out:], dtype=torch.float64, device=dev)
-        w_out = w_out / w_out.sum()
         prev = None
         n_last = min(10, a.score)
         sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -224,8 +225,8 @@ class Evaluator:
                     acc["dpdx_last"] += log["dpdx"].mean(0)
                     # u' rms of the outer layer (plane variances, dz-weighted): relaminarisation empties the
                     # whole channel of turbulence, while a working controller quiets only the wall region
-                    var = flow.u[:, k_out:].var(dim=(-2, -1), unbiased=False).double()
-                    acc["uout_last"] += (var * w_out).sum(-1).sqrt()
+                    var = flow.u[:, self.k_out:].var(dim=(-2, -1), unbiased=False).double()
+                    acc["uout_last"] += (var * self.w_out).sum(-1).sqrt()
             if act is not None:
                 prev = act.double()
             if progress is not None:

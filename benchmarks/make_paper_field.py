@@ -14,7 +14,7 @@ member 0, solver.field_sha256, which refine_es.py records) goes to runs/fields/p
 (--stats-from) also gives the uncontrolled statistics, runs/fields/paper_stats/ (solver.py's profiles.npz
 and summary.json), which benchmarks/compare_mkm.py compares with Moser-Kim-Mansour.
 
-Launch (GPU; 300 time units in 145 s on one H100, 4.1 ms a step with the statistics and monitoring):
+Launch (GPU; 300 time units in 145-163 s on one H100, two spin-ups, 4.1-4.6 ms a step with the statistics and monitoring):
     python benchmarks/make_paper_field.py                         # runs/fields/paper_field.h5 (+ .json, .jsonl)
     python benchmarks/make_paper_field.py --time 300 --every 5 --seed 0
     python benchmarks/make_paper_field.py --device cpu --compile --threads 2 --time 100   # CPU, ~0.5 s a step

@@ -2,8 +2,9 @@
 #   make_field FIELD LOG
 # makes the paper-domain initial field once per machine with benchmarks/make_paper_field.py (the shipped
 # mfu bank tiled 4 x 4, seed 0, 300 t.u. uncontrolled; statistically the same on every machine, not
-# bitwise), so that every stage run on one machine starts from the same field. FIELD_ARGS replaces "--time 300" (a CPU check: "--preset demo
-# --bank data/demo_field.h5 --tile 1 1 --time 2 --device cpu"); FIELD_LIMIT caps it in seconds.
+# bitwise), so that every stage run on one machine starts from the same field.
+# FIELD_ARGS replaces "--time 300" (a CPU check: "--preset demo --bank data/demo_field.h5 --tile 1 1
+# --time 2 --device cpu"); FIELD_LIMIT caps it in seconds.
 make_field() {
   local field=$1 log=$2 t0 rc
   [ -f "$field" ] && return 0
