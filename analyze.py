@@ -724,6 +724,13 @@ def fig_escurve(cases, es, cfg, w: Writer):
     ax.plot(gens, 100 * (best + shift), "o-", color=col, ms=4, label="best fitness" + note)
     if np.any(np.isfinite(mdr)):
         ax.plot(gens, 100 * mdr, "s:", color=col, mfc="white", ms=3.5, label="population-mean DR")
+    # the paper gives its curve in the text only: the population mean at generations 1 and 6, and the
+    # mean penalty at the first and the last generation
+    P = PAPER["escurve"]
+    ax.plot([1, 6], [100 * P["mean_dr_gen1"], 100 * P["mean_dr_gen6"]], "x", color="0.4", ms=5,
+            label="the paper, population mean")
+    axp.plot([1, PAPER_SEARCH["generations"]], [P["mean_penalty_gen1"], P["mean_penalty_last"]], "x",
+             color="0.4", ms=5)
     if dep and es_case and np.isfinite(es_case.a("dr")):
         se = 100 * float(es_case.a("dr_se", 0.0) or 0.0)
         ax.errorbar([dep[0]], [100 * float(es_case.a("dr"))], yerr=[se] if np.isfinite(se) else None,
