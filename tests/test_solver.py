@@ -107,11 +107,12 @@ def test_poisson_second_order_and_methods_agree():
 @pytest.mark.parametrize("compiled", [False, True])
 def test_poisson_methods_identical_on_random_rhs(compiled):
     """The Thomas sweep per wavenumber pair (a loop over z eager, one unrolled kernel compiled)
-    equals the eigen-basis solve."""
-    cfg = small(nx=8, ny=12, nz=10)
+    equals the eigen-basis solve. The grid and batch are those of test_compiled_path_equals_eager,
+    whose compiled sweep kernel this shares."""
+    cfg = small(nz=16, dt=0.0085)
     g = S.Grid(cfg)
     f = torch.randn(2, cfg.nz, cfg.ny, cfg.nx, dtype=F64)
-    f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * 96)
+    f -= (f * torch.as_tensor(g.dzf).view(1, -1, 1, 1)).sum(dim=(1, 2, 3), keepdim=True) / (g.dzf.sum() * cfg.nx * cfg.ny)
     a = S.Poisson(g, "cpu", F64, "eig").solve(f)
     b = S.Poisson(g, "cpu", F64, "sweep", compiled=compiled).solve(f)
     assert torch.allclose(a, b, atol=1e-10), (a - b).abs().max()
@@ -262,13 +263,13 @@ def test_flow_chunk_slabs_equal_the_whole_batch(cn, comp, big):
     """Stepping the batch in slabs of flow_chunk flows (3 = 2 + 1 and 1 + 1 + 1) computes the
     vectorised batch's flow and scalars, with the RHS returned or (big) written in place; also
     through the compiled passes (the slabs are views at storage offsets, as on CUDA). Compiled, the
-    slabs are held against the eager vectorised batch with the same z-solves: a compiled one would
-    add a third set of kernels (for 3 flows) to the slabs' two, the most expensive part of the suite,
-    and compiled = eager is test_compiled_path_equals_eager's (dt and nz are those of the other
-    compiled tests, whose kernels the slabs of one flow share)."""
+    slabs of one flow (the CUDA default) are held against the eager vectorised batch with the same
+    z-solves: compiling for 3 or 2 flows would add kernel sets of their own, the most expensive part of
+    the suite, and compiled = eager is test_compiled_path_equals_eager's (dt and nz are those of the
+    other compiled tests, whose kernels the slabs of one flow share)."""
     poisson = S.choose_z_solves(small(cn_solve=cn), "cpu", F64, comp)[1]   # the compiled choice, for all
     out = []
-    for chunk in (3, 2, 1):
+    for chunk in ((3, 1) if comp else (3, 2, 1)):
         cfg = small(dt=0.0085, cn_solve=cn, poisson=poisson, flow_chunk=chunk, compile=comp and chunk < 3)
         f = random_flow(cfg, batch=3, seed=6, big=big)
         assert f.chunk == chunk and f.rhs_in_place == big and f.use_compile == (comp and chunk < 3)
