@@ -2,6 +2,7 @@
 # Keep what one call of benchmarks/device_paper_finish.sh brought back (its $OUT folder):
 #   bash benchmarks/keep_paper_finish.sh FOLDER
 # es.tgz -> KEEP, results/paper/es/ by default (benchmarks/keep_es_chunk.sh: the state a fresh machine resumes from);
+# es_unreg.tgz -> KEEP_UNREG, results/paper/es_unreg/ by default (Appendix A's search);
 # r/ -> the evaluation's log appended to results/paper/eval/eval.log; once complete, its summary.json and
 #   tab_dr.md into results/paper/eval/ and its stats_<case>.h5 into runs/eval_paper/ (analyze.py's input,
 #   a few MB each, not committed); then analyze.py writes results/paper/eval/{figures,tables}.
@@ -11,6 +12,10 @@ KEEP=${KEEP:-results/paper/es}; export KEEP
 [ -d "$SRC" ] || { echo "keep_paper_finish.sh: error: no folder $SRC" >&2; exit 2; }
 if [ -f "$SRC/es.tgz" ]; then
   T=$(mktemp -d); tar xzf "$SRC/es.tgz" -C "$T" && bash benchmarks/keep_es_chunk.sh "$T"; rm -rf "$T"
+fi
+if [ -f "$SRC/es_unreg.tgz" ]; then   # Appendix A's search
+  T=$(mktemp -d); tar xzf "$SRC/es_unreg.tgz" -C "$T" && KEEP=${KEEP_UNREG:-results/paper/es_unreg} \
+    bash benchmarks/keep_es_chunk.sh "$T"; rm -rf "$T"
 fi
 [ -f "$SRC/r/eval_full.log" ] || exit 0
 mkdir -p "$EV"
