@@ -415,15 +415,32 @@ def next_command(a: Args, preset: str, cfg, init_path: str, out: str) -> str:
 def main(argv=None):
     a = parse_args(argv)
     S.load_compile_cache(a.compile_cache)
+    rc = None
     try:
-        return S.report_errors(lambda: run(a, argv), ESError, P.CheckpointError,
-                               interrupted="interrupted: es_state.pt in the run folder continues with --resume "
-                                           "(the generation in progress is run again)")
+        rc = S.report_errors(lambda: run(a, argv), ESError, P.CheckpointError,
+                             interrupted="interrupted: es_state.pt in the run folder continues with --resume "
+                                         "(the generation in progress is run again)")
+        return rc
     finally:
         if os.environ.get("RANK", "0") == "0":   # one writer under torchrun
             S.save_compile_cache(a.compile_cache)
         if dist.is_initialized():
-            dist.destroy_process_group()
+            leave_process_group(rc)
+
+
+def leave_process_group(rc: int | None):
+    """End a torchrun rank with exit status rc (None: an exception is on its way up, left to Python).
+    A gloo worker thread may still hold the last collective's tensors and need the GIL to free them;
+    met during the interpreter's shutdown, that thread aborts the process (std::terminate, SIGABRT)
+    after every output is written. So the ranks meet at a barrier (none tears down while another
+    still talks), and the process ends, its output flushed, without the interpreter's shutdown."""
+    if rc == 0:
+        dist.barrier()
+    dist.destroy_process_group()
+    if rc is not None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
 
 
 def run(a: Args, argv=None) -> int:

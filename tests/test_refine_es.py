@@ -1,6 +1,7 @@
 """refine_es.py: ES mechanics on analytic objectives, and the real script on a tiny grid."""
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -80,7 +81,9 @@ def es_cmd(d, name, *extra, gens=2):
 
 def run(cmd, cwd):
     r = subprocess.run(cmd, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
+    # a worker's own words (an abort's one line) come before torchrun's long failure report
+    said = [x for x in r.stderr.replace("\r", "\n").splitlines() if re.search(r"error|terminate|Fatal", x, re.I)]
+    assert r.returncode == 0, "\n".join(said[:20]) + "\n...\n" + r.stderr[-1500:]
     return r
 
 
