@@ -1961,6 +1961,8 @@ class RunArgs:
     grid: str = option("", "explicit wall-normal grid instead of the gr stretching: CaNS's grid.bin or grid.out, a "
                        "field .h5 of this solver, a .npy or a text file of the nz+1 faces; an --init or --resume "
                        "field run on an explicit grid keeps it unless --grid, --nz or --gr is given")
+    dt: float = option(0.0, "time step in code units; 0 keeps the preset's (the paper's 0.0085); a resumed run "
+                       "keeps the step it was started with", type=num(float, lo=0, above=True, keep=0.0))
     cfl_max: float = option(-1.0, "stop a run whose convective CFL dt*max(|u|/dx+|v|/dy+|w|/dz) exceeds this; "
                             f"-1 = {TRIP_CFL_MAX:g} from the laminar trip (its transition passes ~1.8 briefly), "
                             "else 1.5", type=num(float, lo=0, above=True, keep=-1.0))
@@ -2066,6 +2068,8 @@ def _run(a: RunArgs) -> int:
         over["grid_file"] = a.grid
     if a.compile:
         over["compile"] = True
+    if a.dt:
+        over["dt"] = a.dt
     if a.cfl_max != -1 or not a.init:
         over["cfl_max"] = a.cfl_max if a.cfl_max != -1 else TRIP_CFL_MAX
     cfg = grid_config(a.preset, nz=a.nz, det_index=a.det_index, implicit_z=not a.explicit_z, poisson=a.poisson,
@@ -2080,6 +2084,11 @@ def _run(a: RunArgs) -> int:
     if a.resume:
         f = load_field(ckpt)
         cfg = carried_grid(a, cfg, ckpt, f["config"])
+        dt0 = (f["config"] or {}).get("dt", cfg.dt)
+        if a.dt and a.dt != dt0:
+            raise SolverError(f"{ckpt} was run with --dt {dt0:g}, not {a.dt:g} (resume with the step it was started "
+                              "with)")
+        cfg = dataclasses.replace(cfg, dt=dt0)
         flow = Channel(cfg, batch=f["u"].shape[0], device=device, dtype=dtype)
         if f["u"].shape[1] != cfg.nz or not same_grid(f["grid"], flow.grid):
             raise SolverError(f"{ckpt} was run on another wall-normal grid than this run's "
@@ -2161,7 +2170,7 @@ def write_outputs(a: RunArgs, cfg: Config, flow: Channel, out: str, wall: float,
     profiles.npz (the time-averaged profiles) of a finished run."""
     summary = dict(preset=a.preset, grid=[cfg.nx, cfg.ny, cfg.nz], device=str(flow.device),
                    device_name=torch.cuda.get_device_name() if flow.device.type == "cuda" else "cpu",
-                   dtype=a.dtype, batch=flow.B, steps=flow.nstep, sim_time=flow.t,
+                   dtype=a.dtype, batch=flow.B, dt=cfg.dt, steps=flow.nstep, sim_time=flow.t,
                    ms_per_step=1e3 * wall / max(1, flow.nstep - done),
                    bulk_velocity=flow.bulk_velocity().tolist(),
                    max_divergence=flow.max_divergence().tolist())

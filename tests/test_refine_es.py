@@ -163,6 +163,18 @@ def test_time_budget_under_torchrun_stops_every_rank_after_the_same_generation(t
     assert torch.load(d / "runs" / "two_budget" / "es_state.pt", weights_only=True)["generation"] == 1
 
 
+def test_bad_input_under_torchrun_is_one_line_error_and_nonzero_exit(tiny_field):
+    """Every rank says what is wrong in one line and the launch fails (no rank left in a collective)."""
+    d = tiny_field
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29579",
+           *es_cmd(d, "two_bad")[1:]]
+    cmd[cmd.index("--init") + 1] = str(d / "missing.h5")
+    r = subprocess.run(cmd, cwd=d, env=ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    said = [x for x in (r.stdout + r.stderr).splitlines() if x.startswith("error: initial field not found")]
+    assert len(said) == 2, r.stderr[-2000:]
+
+
 def test_nan_candidate_gets_worst_rank_and_run_goes_on(tiny_field, monkeypatch, capsys):
     d = tiny_field
     monkeypatch.chdir(d)

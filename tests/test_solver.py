@@ -503,6 +503,23 @@ def test_cli_refuses_a_previous_run_unless_resumed_or_overwritten(tmp_path):
     assert r.returncode == 0 and json.load(open(out / "summary.json"))["steps"] == 4, r.stderr
 
 
+def test_cli_dt_sets_the_step_and_a_resume_keeps_it(tmp_path):
+    """--dt 0.017 takes half the steps of the preset's 0.0085; a resume keeps the step it began with and
+    refuses another."""
+    base = [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
+            "--runs-dir", str(tmp_path), "--run-name", "run"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(base + ["--time", "0.068", "--dt", "0.017"], capture_output=True, text=True, env=env)
+    s = json.load(open(tmp_path / "run" / "summary.json"))
+    assert r.returncode == 0 and s["steps"] == 4 and s["dt"] == 0.017, r.stderr
+    r = subprocess.run(base + ["--time", "0.136", "--resume"], capture_output=True, text=True, env=env)
+    s = json.load(open(tmp_path / "run" / "summary.json"))
+    assert r.returncode == 0 and s["steps"] == 8 and s["dt"] == 0.017, r.stderr
+    r = subprocess.run(base + ["--time", "0.2", "--resume", "--dt", "0.0085"], capture_output=True, text=True,
+                       env=env)
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "--dt 0.017" in r.stderr, r.stderr
+
+
 def test_explicit_and_implicit_diffusion_agree_for_small_dt():
     out = []
     for implicit in (True, False):
