@@ -7,6 +7,7 @@
 #        # policies/gru_marl_es_paper.pt (ES_POLICY=...); evaluate.py skips a default that is absent
 #   TIMING=1 bash benchmarks/device_eval_full.sh   # random-init policies stand in for both (the cost
 #        # does not depend on the weights)
+#   CASES=noctrl,gru_marl RUN=eval_gru R=runs/part_out bash ...   # a part (benchmarks/merge_eval.py joins parts)
 # Resumable: a device command lasts at most 10 minutes, so each call runs until DEADLINE (or STOP
 # seconds), checkpoints (SIGTERM from timeout), and the next call continues with the same command
 # on the same warm machine (the checkpoint is too large to carry back).
@@ -14,7 +15,7 @@
 # 300 t.u., ~145 s on one H100; the same flow statistically, not bit for bit).
 set -uo pipefail
 export PYTHONUNBUFFERED=1
-OUT=${OUT:-runs/out}; R=$OUT/r; mkdir -p $R runs/fields
+OUT=${OUT:-runs/out}; R=${R:-$OUT/r}; mkdir -p $R runs/fields
 FIELD=${INIT:-runs/fields/paper_field.h5}
 . benchmarks/paper_field.sh
 if [ ! -f "$FIELD" ]; then
@@ -30,7 +31,7 @@ else
 fi
 NAME=${RUN:-eval_full}; D=runs/$NAME
 if [ -f $D/checkpoint.pt ]; then ARGS="--resume --run-name $NAME"; else
-  ARGS="--preset ${PRESET:-paper} --init $FIELD --spinup-time 0 $POL --run-name $NAME ${EXTRA:-}"; fi
+  ARGS="--preset ${PRESET:-paper} --init $FIELD --spinup-time 0 $POL ${CASES:+--cases $CASES} --run-name $NAME ${EXTRA:-}"; fi
 [ -n "${DEADLINE:-}" ] && STOP=$(( DEADLINE - $(date +%s) ))
 T0=$(date +%s)
 timeout -s TERM ${STOP:-540} python evaluate.py $ARGS --save-every 50 --no-progress >> $R/eval_full.log 2>&1

@@ -1,20 +1,24 @@
 #!/usr/bin/env bash
 # The rest of the paper-domain reproduction on one GPU machine, as calls of one and the same command: the
-# refinement's generations up to 8 (device_es_paper.sh), then the four-case evaluation of its deployed
-# candidate (device_eval_full.sh) from the same field, then (UNREG=0 skips it) Appendix A's search on the bare
-# net saving (RUN=es_unreg, kept in results/paper/es_unreg), each call ending by DEADLINE:
+# refinement's generations up to 8 (device_es_paper.sh), then the four-case evaluation from the same field in
+# two parts, each a run of its own that fits one call even on a fresh machine (field ~190 s + part, estimated
+# EVAL_EST=300 s: es = noctrl, opposition, es; gru = noctrl, gru_marl; benchmarks/merge_eval.py joins them),
+# then (UNREG=0 skips it) Appendix A's search on the bare net saving (RUN=es_unreg, kept in
+# results/paper/es_unreg), each call ending by DEADLINE:
 #   DEADLINE=$(( $(date +%s) + 585 )) bash benchmarks/device_paper_finish.sh      # repeat until "done"
 #   bash benchmarks/keep_paper_finish.sh FOLDER    # after each call: what came back, into results/paper/
 # What comes back ($OUT, 8 files at most): es.tgz (the refinement's files, when it ran in this call),
-# r/ (device_eval_full.sh's summary.json, tab_dr.md, stats_<case>.h5 and log) and es_unreg.tgz.
-# The refinement resumes on a fresh machine from results/paper/es/; the evaluation's checkpoint does not come
-# back, so the evaluation continues only on the same warm machine (a fresh one starts it again).
+# eval_es.tgz / eval_gru.tgz (a part's summary.json, tab_dr.md, stats_<case>.h5 and log) and es_unreg.tgz.
+# The refinement resumes on a fresh machine from results/paper/es/; a part's checkpoint (whole flows) does not
+# come back, so a part cut by DEADLINE continues only on the same warm machine (a fresh one starts it again);
+# a part starts only when its estimate fits the time left.
 # A CPU check: PRESET=demo FIELD_ARGS="--preset demo --bank data/demo_field.h5 --tile 1 1 --time 1 --device cpu"
-#   ES_EXTRA="--device cpu --pairs 1 --settle 1 --score 2 --steps-per-actuation 5" MAX_GENS=1
+#   ES_EXTRA="--device cpu --pairs 1 --settle 1 --score 2 --steps-per-actuation 5" MAX_GENS=1 EVAL_EST=60
 #   EVAL_EXTRA="--device cpu --window-learnt 1 --window-baseline 0.5 --block-min 0.1 --steps-per-actuation 5" ...
 set -uo pipefail
 : "${DEADLINE:?set DEADLINE, the epoch second by which this call must have ended}"
 OUT=${OUT:-runs/out}; MAX_GENS=${MAX_GENS:-8}; KEEP=${KEEP:-results/paper/es}; RUN=${RUN:-es_paper}
+EVKEEP=${EVKEEP:-results/paper/eval/parts}   # where keep_paper_finish.sh keeps each finished part
 mkdir -p "$OUT"
 gens_done() {   # generations in an ES state file (0 without one)
   [ -f "$1" ] || { echo 0; return; }
@@ -44,19 +48,24 @@ if [ "$DONE" -lt "$MAX_GENS" ]; then
   DONE=$(gens_done "runs/$RUN/es_state.pt")
 fi
 if [ "$DONE" -lt "$MAX_GENS" ]; then echo "refinement at generation $DONE of $MAX_GENS: the next call goes on"; exit 0; fi
-EV=runs/${EVAL_RUN:-eval_full}
-if [ -f "$EV/summary.json" ] && [ ! -f "$EV/checkpoint.pt" ]; then   # its files came back with the call that ended it
-  echo "done: the four-case evaluation was complete already"; unreg
-fi
-if [ -f results/paper/eval/summary.json ] && [ ! -d "$EV" ]; then   # kept from an earlier machine
-  echo "done: the four-case evaluation is in results/paper/eval"; unreg
-fi
 POL=runs/$RUN/policy_deployed.pt; [ -f "$POL" ] || POL=$KEEP/policy_deployed.pt
-LEFT=$(( DEADLINE - $(date +%s) ))
-if [ "$LEFT" -lt 60 ]; then echo "refinement done; $LEFT s left: the evaluation starts in the next call"; exit 0; fi
-echo "evaluation of $POL ($LEFT s left)"
-ES_POLICY=$POL OUT=$OUT DEADLINE=$DEADLINE EXTRA="${EVAL_EXTRA:-}" RUN=${EVAL_RUN:-eval_full} \
-  bash benchmarks/device_eval_full.sh
-grep -q "^wrote" "$OUT/r/eval_full.log" 2>/dev/null || exit 0
-echo "done: the four-case evaluation is complete"
+part_done() {   # kept from an earlier call, or finished on this machine (its files came back with that call)
+  [ -f "$EVKEEP/$1/summary.json" ] || { [ -f "runs/eval_$1/summary.json" ] && [ ! -f "runs/eval_$1/checkpoint.pt" ]; }
+}
+for part in es gru; do
+  part_done $part && continue
+  need=${EVAL_EST:-300}; [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
+  [ -f "runs/eval_$part/checkpoint.pt" ] && need=60   # resumes on this machine
+  LEFT=$(( DEADLINE - $(date +%s) ))
+  if [ "$LEFT" -lt "$need" ]; then echo "evaluation part $part needs ~$need s, $LEFT s left: the next call runs it"; exit 0; fi
+  case $part in es) CASES=noctrl,opposition,es ;; gru) CASES=noctrl,gru_marl ;; esac
+  F=""; [ -f "runs/eval_$part/checkpoint.pt" ] || F=--overwrite   # a part that never checkpointed starts afresh
+  echo "evaluation part $part ($CASES; $LEFT s left)"
+  rm -rf "runs/part_out/$part" && mkdir -p "runs/part_out/$part"
+  ES_POLICY=$POL GRU_MARL=${GRU_MARL:-policies/gru_marl_mfu.pt} CASES=$CASES RUN=eval_$part R=runs/part_out/$part \
+    OUT=$OUT DEADLINE=$DEADLINE EXTRA="$F ${EVAL_EXTRA:-}" bash benchmarks/device_eval_full.sh
+  tar czf "$OUT/eval_$part.tgz" -C "runs/part_out/$part" .
+  grep -q "^wrote" "runs/part_out/$part/eval_full.log" 2>/dev/null || exit 0   # cut: it resumes in the next call
+done
+echo "done: both parts of the four-case evaluation are complete"
 unreg

@@ -3,11 +3,14 @@
 #   bash benchmarks/keep_paper_finish.sh FOLDER
 # es.tgz -> KEEP, results/paper/es/ by default (benchmarks/keep_es_chunk.sh: the state a fresh machine resumes from);
 # es_unreg.tgz -> KEEP_UNREG, results/paper/es_unreg/ by default (Appendix A's search);
-# r/ -> the evaluation's log appended to results/paper/eval/eval.log; once complete, its summary.json and
-#   tab_dr.md into results/paper/eval/ and its stats_<case>.h5 into runs/eval_paper/ (analyze.py's input,
-#   a few MB each, not committed); then analyze.py writes results/paper/eval/{figures,tables}.
+# eval_es.tgz / eval_gru.tgz -> the part's log appended to PARTS/<part>/eval.log (PARTS: results/paper/eval/parts);
+#   once the part is complete, its summary.json, tab_dr.md and stats_<case>.h5 (~3 MB each, analyze.py's input)
+#   into PARTS/<part>/. Once both parts are kept, benchmarks/merge_eval.py joins them into RUNDIR
+#   (runs/eval_paper), its summary.json and tab_dr.md go to results/paper/eval/, and analyze.py writes
+#   results/paper/eval/{figures,tables}.
 set -euo pipefail
 SRC=${1:?usage: keep_paper_finish.sh FOLDER}; EV=${EV:-results/paper/eval}; RUNDIR=${RUNDIR:-runs/eval_paper}
+PARTS=${PARTS:-$EV/parts}
 KEEP=${KEEP:-results/paper/es}; export KEEP
 [ -d "$SRC" ] || { echo "keep_paper_finish.sh: error: no folder $SRC" >&2; exit 2; }
 if [ -f "$SRC/es.tgz" ]; then
@@ -17,15 +20,27 @@ if [ -f "$SRC/es_unreg.tgz" ]; then   # Appendix A's search
   T=$(mktemp -d); tar xzf "$SRC/es_unreg.tgz" -C "$T" && KEEP=${KEEP_UNREG:-results/paper/es_unreg} \
     bash benchmarks/keep_es_chunk.sh "$T"; rm -rf "$T"
 fi
-[ -f "$SRC/r/eval_full.log" ] || exit 0
-mkdir -p "$EV"
-tr '\r' '\n' < "$SRC/r/eval_full.log" | grep -v -E "it/s|s/it|act/s" | grep -v '^\s*$' >> "$EV/eval.log"
-if [ ! -f "$SRC/r/summary.json" ]; then echo "evaluation not complete yet: log appended to $EV/eval.log"; exit 0; fi
-install -m 644 "$SRC/r/summary.json" "$SRC/r/tab_dr.md" "$EV/"
-mkdir -p "$RUNDIR"; install -m 644 "$SRC"/r/stats_*.h5 "$RUNDIR/"
+for part in es gru; do   # a part of the evaluation: its log always, its files once it is complete
+  [ -f "$SRC/eval_$part.tgz" ] || continue
+  T=$(mktemp -d); tar xzf "$SRC/eval_$part.tgz" -C "$T"; P=$PARTS/$part; mkdir -p "$P"
+  [ -f "$T/eval_full.log" ] && tr '\r' '\n' < "$T/eval_full.log" | grep -v -E "it/s|s/it|act/s" | grep -v '^\s*$' >> "$P/eval.log"
+  if [ -f "$T/summary.json" ]; then
+    install -m 644 "$T/summary.json" "$T/tab_dr.md" "$T"/stats_*.h5 "$P/"
+    [ -f "$T/paper_field.json" ] && install -m 644 "$T/paper_field.json" "$P/"
+    echo "kept: evaluation part $part in $P"
+  else
+    echo "evaluation part $part not complete yet: log appended to $P/eval.log"
+  fi
+  rm -rf "$T"
+done
+for part in es gru; do [ -f "$PARTS/$part/summary.json" ] || exit 0; done
+# parts from two machines may start from fields made again (statistically the same): merged, and said so
+python benchmarks/merge_eval.py "$PARTS/es" "$PARTS/gru" --out "$RUNDIR" --allow-other-fields > "$EV/merge.log" 2>&1 \
+  || { echo "merge_eval.py failed: $EV/merge.log" >&2; exit 1; }
+install -m 644 "$RUNDIR/summary.json" "$RUNDIR/tab_dr.md" "$EV/"
 for f in es_log.jsonl es_summary.json; do   # analyze.py's refinement curve
   [ -f "$KEEP/$f" ] && install -m 644 "$KEEP/$f" "$RUNDIR/"
 done
 python analyze.py "$RUNDIR" --formats png > "$EV/analyze.log" 2>&1 || { echo "analyze.py failed: $EV/analyze.log" >&2; exit 1; }
 rm -rf "$EV/figures" "$EV/tables" && cp -r "$RUNDIR/figures" "$RUNDIR/tables" "$EV/"
-echo "kept: $EV (summary.json, tab_dr.md, eval.log, figures/, tables/); analyze.py's input in $RUNDIR"
+echo "kept: $EV (summary.json and tab_dr.md of the merged parts, merge.log, figures/, tables/); analyze.py's input in $RUNDIR"

@@ -292,6 +292,7 @@ def test_resume_equals_uninterrupted(inputs, run_dir, tmp_path):
     assert os.path.isfile(out / "checkpoint.pt") and not os.path.exists(out / "summary.json")
     assert E.main(argv(inputs, out)) == 2  # refuses to overwrite an unfinished run
     assert E.main([*run_flags(out), "--resume", "--no-progress"]) == 0
+    assert summary(out)["init_sha256"] == summary(run_dir)["init_sha256"]   # kept in the checkpoint
     a, b = flat_numbers(summary(run_dir)["cases"]), flat_numbers(summary(out)["cases"])
     assert a.keys() == b.keys() and len(a) > 80
     for k in a:
@@ -522,3 +523,46 @@ def test_pool_tables_means_each_number_over_the_starts(tmp_path):
     out.unlink()
     p = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True)
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "cases" in p.stderr and not out.exists()
+
+
+def test_evaluation_in_parts_merges_to_the_four_case_run(inputs, run_dir, tmp_path):
+    """The paper-domain evaluation runs as two parts from one field (each fits a short GPU call):
+    merged, they give the four-case run's numbers and stats files, each case against its own part's
+    non-actuated run, which is the same flow."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import merge_eval as M
+    a, b, out = tmp_path / "part_es", tmp_path / "part_gru", tmp_path / "merged"
+    assert E.main(argv(inputs, a, "--cases", "noctrl,opposition,es")) == 0
+    assert E.main(argv(inputs, b, "--cases", "noctrl,gru_marl")) == 0
+    sha = S.field_sha256(S.load_field(str(inputs / "init.h5")))
+    assert summary(a)["init_sha256"] == summary(b)["init_sha256"] == summary(run_dir)["init_sha256"] == sha
+    assert M.main([str(a), str(b), "--out", str(out)]) == 0
+    m, one = summary(out), summary(run_dir)
+    assert list(m["cases"]) == ["noctrl", "opposition", "gru_marl", "es"]
+    assert [p["cases"] for p in m["parts"]] == [["noctrl", "opposition", "es"], ["noctrl", "gru_marl"]]
+    assert all(p["noctrl_dpdx_rel_diff"] < 1e-12 for p in m["parts"])
+    x, y = flat_numbers(one["cases"]), flat_numbers(m["cases"])
+    assert x.keys() == y.keys()
+    for k in x:  # batch size changes only the round-off
+        assert y[k] == pytest.approx(x[k], rel=1e-9, abs=1e-15), k
+    for name in ("noctrl", "opposition", "gru_marl", "es"):
+        with h5py.File(run_dir / f"stats_{name}.h5") as f, h5py.File(out / f"stats_{name}.h5") as g:
+            assert g.attrs["dr"] == pytest.approx(f.attrs["dr"], rel=1e-9, abs=1e-15), name
+    assert (out / "es_log.jsonl").read_text() == (inputs / "es_log.jsonl").read_text()
+    assert "| ES |" in (out / "tab_dr.md").read_text()
+    assert an.main([str(out), "--out", str(tmp_path / "analysis"), "--formats", "png", "--strict"]) == 0
+    # parts that do not belong together are refused, with one line
+    assert M.main([str(a), str(a), "--out", str(tmp_path / "bad")]) == 2            # es twice
+    c = tmp_path / "part_other"
+    assert E.main(argv(inputs, c, "--cases", "noctrl,gru_marl", "--opposition-alpha", "0.5")) == 0
+    assert M.main([str(a), str(c), "--out", str(tmp_path / "bad")]) == 2            # other settings
+    other = tmp_path / "other.h5"                                                   # a field made again
+    flow = S.Channel(S.Config(**GRID), batch=1, dtype=torch.float64)
+    flow.init_laminar(noise=0.3, vortices=0.3, seed=2)
+    flow.advance(20)
+    S.save_field(str(other), flow)
+    d = tmp_path / "part_gru_other"
+    assert E.main(argv(inputs, d, "--cases", "noctrl,gru_marl", "--init", str(other))) == 0   # the last --init
+    assert M.main([str(a), str(d), "--out", str(tmp_path / "bad")]) == 2
+    assert M.main([str(a), str(d), "--out", str(tmp_path / "ok"), "--allow-other-fields"]) == 0
+    assert summary(tmp_path / "ok")["same_field"] is False and m["same_field"] is True
