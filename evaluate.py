@@ -28,9 +28,10 @@ Launch:
     python evaluate.py --help                                                    # every flag
 
 Outputs (RUNS_DIR/NAME/, runs/NAME by default; every file written atomically, temp then os.replace):
-    summary.json          settings, schedule, timing, and per case: DR with its block standard
-                          error, u_tau, Re_tau_eff, P_p, W_w, KE flux, E, net saving, momentum
-                          residual, actuation rms, saturated fraction, status
+    summary.json          settings, schedule, timing, the initial field's content checksum
+                          (init_sha256, as refine_es.py records it), and per case: DR with its block
+                          standard error, u_tau, Re_tau_eff, P_p, W_w, KE flux, E, net saving,
+                          momentum residual, actuation rms, saturated fraction, status
     tab_dr.md             Table tab:dr as in the paper (DR, u_tau, Re_tau_eff) + an extended table
     stats_<case>.h5       the input schema of analyze.py (its module docstring), one per case
     init_field.h5         the spun-up initial field (only when a spin-up ran; reuse with --init)
