@@ -553,7 +553,7 @@ def read_init(cfg: Config, scfg: S.Config):
                         f"(spin one up with solver.py --preset {cfg.preset}, or omit --init)")
     m = cfg.init_member
     fields_ = {k: np.asarray(f[k][m]) for k in "uvwp"}
-    # the checksum refine_es.py records (member 0 of the file): two evaluations from one field compare
+    # the member's checksum, as refine_es.py records member 0's: runs from one field can be told apart
     sha = S.field_sha256({k: f[k][m:m + 1] for k in "uvwp"})
     if tiled:
         print(f"tiling the {nyf}x{nxf} init field {ty}x{tx} times onto {scfg.ny}x{scfg.nx}")
@@ -873,17 +873,18 @@ def set_up(cfg: Config, ckpt):
     n_settle = 8 if cfg.settle < 0 else int(round(cfg.settle / T_act))
     for c in cases:
         c.n_win = max(1, int(round(c.window / T_act)))
-    su = Setup(cfg, scfg, out_dir, device, dtype, cases, T_act, n_settle, n_settle + max(c.n_win for c in cases))
     init = None
     if ckpt is not None:
-        su.init_sha256 = str(ckpt.get("init_sha256", ""))
+        sha = str(ckpt.get("init_sha256", ""))
         saved_cases = [(d["name"], d["sha256"]) for d in ckpt["cases"]]
         if saved_cases != [(c.name, c.sha256) for c in cases]:
             raise EvalError("the policies or cases differ from those of the checkpoint "
                             f"(saved: {', '.join(n for n, _ in saved_cases)}); a policy file changed?")
     else:  # read here, so that a bad --init fails before the run folder is touched
-        init_fields, tiled, su.init_sha256 = read_init(cfg, scfg)
+        init_fields, tiled, sha = read_init(cfg, scfg)
         init = (init_fields, tiled)
+    su = Setup(cfg, scfg, out_dir, device, dtype, cases, T_act, n_settle, n_settle + max(c.n_win for c in cases),
+               init_sha256=sha)
     inputs = {os.path.realpath(p) for p in [cfg.init] + [c.path for c in cases] if p}
     for name in stale:  # --overwrite, every input good: the previous run's files go (never an input)
         if os.path.realpath(os.path.join(out_dir, name)) not in inputs:
@@ -1073,9 +1074,9 @@ def drop_finished(su: Setup, st: State):
 def save_checkpoint(su: Setup, st: State, elapsed: float):
     """checkpoint.pt: everything a --resume needs to go on to the same numbers."""
     cases, rows = su.cases, st.rows
-    state = dict(version=1, config=dataclasses.asdict(su.cfg), init_sha256=su.init_sha256, it=st.it, t=st.flow.t,
-                 nstep=st.flow.nstep,
-                 rows=list(rows), u_tau_ref=st.u_tau_ref, died=st.died, elapsed=elapsed,
+    state = dict(version=1, config=dataclasses.asdict(su.cfg), init_sha256=su.init_sha256, it=st.it,
+                 t=st.flow.t, nstep=st.flow.nstep, rows=list(rows), u_tau_ref=st.u_tau_ref, died=st.died,
+                 elapsed=elapsed,
                  cases=[dict(name=c.name, path=c.path, sha256=c.sha256) for c in cases],
                  fields={k: v.detach().cpu().clone() for k, v in st.flow.state().items()},
                  alive=st.alive.cpu(), acc=st.acc.state_dict(), rng=torch.get_rng_state(),
@@ -1113,8 +1114,8 @@ def write_summary(su: Setup, st: State, results: dict, files: list):
                                                      (item.partition("=") for item in cfg.policy)])
     summary = dict(
         config=config, run=S.project_path(out_dir), init_sha256=su.init_sha256 or None, preset=cfg.preset,
-        grid=[scfg.nx, scfg.ny, scfg.nz],
-        det_index=scfg.det_index, dt=scfg.dt, actuation_interval=su.T_act, t_settle=su.n_settle * su.T_act,
+        grid=[scfg.nx, scfg.ny, scfg.nz], det_index=scfg.det_index, dt=scfg.dt, actuation_interval=su.T_act,
+        t_settle=su.n_settle * su.T_act,
         device=str(device), device_name=torch.cuda.get_device_name() if device.type == "cuda" else "cpu",
         dtype=str(su.dtype)[6:], torch=torch.__version__, git_commit=S.git_commit(),
         wall_seconds=st.elapsed + wall, wall_seconds_this_invocation=wall,
