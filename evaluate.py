@@ -31,7 +31,8 @@ Outputs (RUNS_DIR/NAME/, runs/NAME by default; every file written atomically, te
     summary.json          settings, schedule, timing, the initial field's content checksum
                           (init_sha256, as refine_es.py records it), and per case: DR with its block
                           standard error, u_tau, Re_tau_eff, P_p, W_w, KE flux, E, net saving,
-                          momentum residual, actuation rms, saturated fraction, status
+                          momentum residual, actuation rms, saturated fraction, status; a learnt
+                          case also its policy file's sha256 and its weights' (policy.weights_sha256)
     tab_dr.md             Table tab:dr as in the paper (DR, u_tau, Re_tau_eff) + an extended table
     stats_<case>.h5       the input schema of analyze.py (its module docstring), one per case
     init_field.h5         the spun-up initial field (only when a spin-up ran; reuse with --init)
@@ -455,6 +456,7 @@ class Case:
     path: str = ""
     sha256: str = ""
     net: object = None
+    weights_sha256: str = ""     # the controller's identity (policy.weights_sha256), whatever file holds it
     n_win: int = 0               # window in actuation intervals
 
 
@@ -505,7 +507,8 @@ def select_cases(cfg: Config) -> list[Case]:
             net, _ = P.load_policy(path, pickle_hint=None)
         except P.CheckpointError as e:
             raise EvalError(f"case {name}: {S.one_line(e)}") from None
-        out.append(Case(name, LABELS.get(name, name), "policy", cfg.window_learnt, path, S.file_sha256(path), net))
+        out.append(Case(name, LABELS.get(name, name), "policy", cfg.window_learnt, path, S.file_sha256(path), net,
+                        P.weights_sha256(net)))
     return out
 
 
@@ -646,7 +649,7 @@ def case_record(c, j, x, ref, acc, cfg, scfg, g, n_settle, T_act, u_tau_ref):
     wall_in = m["ke_flux"] - m["wall_power"]
     E_in = P.expenditure(m["pumping_power"], wall_in, H)
     r = dict(label=c.label, status="ok", policy=S.project_path(c.path) or None, policy_sha256=c.sha256 or None,
-             t_window=c.n_win * T_act,
+             policy_weights_sha256=c.weights_sha256 or None, t_window=c.n_win * T_act,
              n_samples=c.n_win, dpdx_mean=dp, dpdx_se=bse["se"], dpdx_ref=dp0, dr=dr, dr_se=dr_se,
              dr_se_case_only=dr_se_case, block_time=bse["block_time"], block_samples=bse["block_samples"],
              n_blocks=bse["n_blocks"], block_plateau=bse["plateau"], tau_w=m["tau_w"], u_tau=u_tau,

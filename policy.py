@@ -45,6 +45,8 @@ Launch:
     python policy.py --bench --device cpu --dtype float64 --reps 3
 """
 import functools
+import hashlib
+import json
 import math
 import os
 import re
@@ -275,6 +277,18 @@ def set_flat(net, vec):
     with torch.no_grad():
         for p, v in zip(net.parameters(), net.unflatten(vec).values()):
             p.copy_(v)
+
+
+def weights_sha256(net):
+    """The controller's identity whatever file holds it: sha256 of the network's config and of every
+    state-dict tensor (name, dtype, shape, bytes), so two files that differ only in their metadata
+    (a policy saved again after a generation that kept it) give the same value."""
+    h = hashlib.sha256(json.dumps(asdict(net.cfg), sort_keys=True, default=list).encode())
+    for k, v in sorted(net.state_dict().items()):
+        v = v.detach().cpu().contiguous()
+        h.update(f"{k}:{v.dtype}:{tuple(v.shape)}".encode())
+        h.update(v.view(torch.uint8).numpy().tobytes() if v.numel() else b"")
+    return h.hexdigest()
 
 
 def param_breakdown(net):

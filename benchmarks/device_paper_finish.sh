@@ -7,11 +7,14 @@
 # results/paper/es_unreg), each call ending by DEADLINE:
 #   DEADLINE=$(( $(date +%s) + 585 )) bash benchmarks/device_paper_finish.sh      # repeat until "done"
 #   bash benchmarks/keep_paper_finish.sh FOLDER    # after each call: what came back, into results/paper/
+#   EVAL_FIRST=1 DEADLINE=...   # the policy deployed so far evaluated first, then the generations left; part es
+#        # runs again only if they deploy other weights (policy.weights_sha256; the file is saved again anyway)
+# A stage starts only when its estimate fits the time left: a generation GEN_EST (240 s), a part EVAL_EST
+# (300 s), each + FIELD_EST (200 s) while the machine has no field yet.
 # What comes back ($OUT, 8 files at most): es.tgz (the refinement's files, when it ran in this call),
 # eval_es.tgz / eval_gru.tgz (a part's summary.json, tab_dr.md, stats_<case>.h5 and log) and es_unreg.tgz.
 # The refinement resumes on a fresh machine from results/paper/es/; a part's checkpoint (whole flows) does not
-# come back, so a part cut by DEADLINE continues only on the same warm machine (a fresh one starts it again);
-# a part starts only when its estimate fits the time left.
+# come back, so a part cut by DEADLINE continues only on the same warm machine (a fresh one starts it again).
 # A CPU check: PRESET=demo FIELD_ARGS="--preset demo --bank data/demo_field.h5 --tile 1 1 --time 1 --device cpu"
 #   ES_EXTRA="--device cpu --pairs 1 --settle 1 --score 2 --steps-per-actuation 5" MAX_GENS=1 EVAL_EST=60
 #   EVAL_EXTRA="--device cpu --window-learnt 1 --window-baseline 0.5 --block-min 0.1 --steps-per-actuation 5" ...
@@ -39,33 +42,61 @@ unreg() {   # Appendix A: the same search on the bare net saving, in the time le
 }
 STATE=runs/$RUN/es_state.pt; [ -f "$STATE" ] || STATE=$KEEP/es_state.pt
 DONE=$(gens_done "$STATE")
-if [ "$DONE" -lt "$MAX_GENS" ]; then
-  rm -rf runs/es_out && mkdir -p runs/es_out
-  GENS=$(( MAX_GENS - DONE )) MAX_GENS=$MAX_GENS OUT=runs/es_out EXTRA="${ES_EXTRA:-}" \
-    bash benchmarks/device_es_paper.sh; rc=$?
-  tar czf "$OUT/es.tgz" -C runs/es_out .
-  [ $rc -eq 0 ] || { echo "refinement rc=$rc"; exit $rc; }
-  DONE=$(gens_done "runs/$RUN/es_state.pt")
-fi
-if [ "$DONE" -lt "$MAX_GENS" ]; then echo "refinement at generation $DONE of $MAX_GENS: the next call goes on"; exit 0; fi
-POL=runs/$RUN/policy_deployed.pt; [ -f "$POL" ] || POL=$KEEP/policy_deployed.pt
-part_done() {   # kept from an earlier call, or finished on this machine (its files came back with that call)
-  [ -f "$EVKEEP/$1/summary.json" ] || { [ -f "runs/eval_$1/summary.json" ] && [ ! -f "runs/eval_$1/checkpoint.pt" ]; }
+refine() {   # the generations left, each started only when its estimate (GEN_EST) fits the time left
+  if [ "$DONE" -lt "$MAX_GENS" ]; then
+    local need=${GEN_EST:-240} left rc; [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
+    left=$(( DEADLINE - $(date +%s) ))
+    [ "$left" -ge "$need" ] || { echo "refinement: generation $(( DONE + 1 )) needs ~$need s, $left s left: the next call runs it"; exit 0; }
+    rm -rf runs/es_out && mkdir -p runs/es_out
+    GENS=$(( MAX_GENS - DONE )) MAX_GENS=$MAX_GENS OUT=runs/es_out EXTRA="${ES_EXTRA:-}" \
+      bash benchmarks/device_es_paper.sh; rc=$?
+    tar czf "$OUT/es.tgz" -C runs/es_out .
+    [ $rc -eq 0 ] || { echo "refinement rc=$rc"; exit $rc; }
+    DONE=$(gens_done "runs/$RUN/es_state.pt")
+  fi
+  [ "$DONE" -ge "$MAX_GENS" ] || { echo "refinement at generation $DONE of $MAX_GENS: the next call goes on"; exit 0; }
 }
-for part in es gru; do
-  part_done $part && continue
-  need=${EVAL_EST:-300}; [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
-  [ -f "runs/eval_$part/checkpoint.pt" ] && need=60   # resumes on this machine
-  LEFT=$(( DEADLINE - $(date +%s) ))
-  if [ "$LEFT" -lt "$need" ]; then echo "evaluation part $part needs ~$need s, $LEFT s left: the next call runs it"; exit 0; fi
-  case $part in es) CASES=noctrl,opposition,es ;; gru) CASES=noctrl,gru_marl ;; esac
-  F=""; [ -f "runs/eval_$part/checkpoint.pt" ] || F=--overwrite   # a part that never checkpointed starts afresh
-  echo "evaluation part $part ($CASES; $LEFT s left)"
-  rm -rf "runs/part_out/$part" && mkdir -p "runs/part_out/$part"
-  ES_POLICY=$POL GRU_MARL=${GRU_MARL:-policies/gru_marl_mfu.pt} CASES=$CASES RUN=eval_$part R=runs/part_out/$part \
-    OUT=$OUT DEADLINE=$DEADLINE EXTRA="$F ${EVAL_EXTRA:-}" bash benchmarks/device_eval_full.sh
-  tar czf "$OUT/eval_$part.tgz" -C "runs/part_out/$part" .
-  grep -q "^wrote" "runs/part_out/$part/eval_full.log" 2>/dev/null || exit 0   # cut: it resumes in the next call
-done
-echo "done: both parts of the four-case evaluation are complete"
+weights() {   # policy.weights_sha256 of a policy file: the controller, whatever metadata the file holds
+  python -c "import sys, policy as P; print(P.weights_sha256(P.load_policy(sys.argv[1])[0]))" "$1"
+}
+part_done() {   # finished on this machine (its files came back with that call), else kept from an earlier call;
+  # part es only if it ran the weights deployed now (a later generation may deploy another candidate)
+  local s=runs/eval_$1/summary.json ran
+  { [ -f "$s" ] && [ ! -f "runs/eval_$1/checkpoint.pt" ]; } || s=$EVKEEP/$1/summary.json
+  [ -f "$s" ] || return 1
+  [ "$1" = es ] || return 0
+  ran=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['cases']['es'].get('policy_weights_sha256') or '')" "$s")
+  { [ -z "$ran" ] || [ "$ran" = "$(weights "$POL")" ]; } && return 0
+  echo "evaluation part es ran other weights than $POL deploys now: it runs again"; return 1
+}
+evaluate_parts() {   # part es, then part gru, each started only when its estimate (EVAL_EST) fits the time left
+  POL=runs/$RUN/policy_deployed.pt; [ -f "$POL" ] || POL=$KEEP/policy_deployed.pt
+  local part need LEFT CASES F
+  for part in es gru; do
+    part_done $part && continue
+    if [ -f "runs/eval_$part/checkpoint.pt" ] && [ "$part" = es ] \
+       && [ "$(cat runs/eval_es.weights 2>/dev/null)" != "$(weights "$POL")" ]; then
+      echo "the cut part es ran other weights than $POL deploys now: it starts again"; rm -rf runs/eval_es
+    fi
+    need=${EVAL_EST:-300}; [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
+    [ -f "runs/eval_$part/checkpoint.pt" ] && need=60   # resumes on this machine
+    LEFT=$(( DEADLINE - $(date +%s) ))
+    if [ "$LEFT" -lt "$need" ]; then echo "evaluation part $part needs ~$need s, $LEFT s left: the next call runs it"; exit 0; fi
+    case $part in es) CASES=noctrl,opposition,es ;; gru) CASES=noctrl,gru_marl ;; esac
+    F=""; [ -f "runs/eval_$part/checkpoint.pt" ] || F=--overwrite   # a part that never checkpointed starts afresh
+    [ -n "$F" ] && [ "$part" = es ] && weights "$POL" > runs/eval_es.weights
+    echo "evaluation part $part ($CASES; $LEFT s left)"
+    rm -rf "runs/part_out/$part" && mkdir -p "runs/part_out/$part"
+    ES_POLICY=$POL GRU_MARL=${GRU_MARL:-policies/gru_marl_mfu.pt} CASES=$CASES RUN=eval_$part R=runs/part_out/$part \
+      OUT=$OUT DEADLINE=$DEADLINE EXTRA="$F ${EVAL_EXTRA:-}" bash benchmarks/device_eval_full.sh
+    tar czf "$OUT/eval_$part.tgz" -C "runs/part_out/$part" .
+    grep -q "^wrote" "runs/part_out/$part/eval_full.log" 2>/dev/null || exit 0   # cut: it resumes in the next call
+  done
+  [ -n "${SAID:-}" ] || echo "done: both parts of the four-case evaluation are complete"; SAID=1
+}
+if [ "${EVAL_FIRST:-0}" = 1 ]; then   # the policy deployed so far evaluated first, the generations left after it
+  evaluate_parts; refine; evaluate_parts
+else
+  refine; evaluate_parts
+fi
 unreg

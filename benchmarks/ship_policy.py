@@ -6,9 +6,10 @@ to its metadata, from evaluate.py summaries of that same file:
                     opposition control in the same run, evaluate.py's commit}, one entry per --eval
   shipped_from     the source file and its sha256; shipped_commit; saved_at becomes the shipping time
 The training metadata (command, commit, env_actuations, updates, ...) is kept as it is. The case of each
-summary is the one that ran this very file (by sha256; --case names it instead); an --eval whose case
-ran another policy file (its sha256, else its file name) is refused: the numbers would not be this
-policy's. A summary of the copy already shipped at OUT from this same file counts as this file's, so a
+summary is the one that ran this very file (by sha256) or the same weights in another file (by
+policy.weights_sha256, e.g. the deployed policy saved again by a later generation that kept it; --case
+names it instead); an --eval whose case ran other weights (its sha256s, else its file name) is refused:
+the numbers would not be this policy's. A summary of the copy already shipped at OUT from this same file counts as this file's, so a
 shipped policy gains the evaluations run on it by shipping again with all its --eval.
 A JSON twin (OUT with .json) holds the metadata for a reader without torch.
 
@@ -40,23 +41,24 @@ class Args:
                          "this file's, else gru_marl; e.g. es, or a NAME of evaluate.py --policy NAME=PATH)")
 
 
-def eval_entry(path: str, case: str, policy_path: str, shas: set) -> dict:
+def eval_entry(path: str, case: str, policy_path: str, shas: set, weights: str) -> dict:
     """The numbers of one summary's case that ran this policy (shas: the sha256 of its file and of its
-    shipped copy)."""
+    shipped copy; weights: policy.weights_sha256 of its network)."""
     if not os.path.isfile(path):
         raise S.SolverError(f"--eval {path}: not found")
     try:
         s = json.load(open(path))
     except ValueError as e:
         raise S.SolverError(f"--eval {path}: not JSON ({S.one_line(e)})") from None
-    if not case:   # the case that ran this very file
-        case = next((k for k, c in s.get("cases", {}).items() if c.get("policy_sha256") in shas), "gru_marl")
+    ran_this = lambda c: c.get("policy_sha256") in shas or c.get("policy_weights_sha256") == weights
+    if not case:   # the case that ran this very file, or these weights
+        case = next((k for k, c in s.get("cases", {}).items() if ran_this(c)), "gru_marl")
     c = s.get("cases", {}).get(case)
     if not c or c.get("status") != "ok" or c.get("dr") is None:
         raise S.SolverError(f"--eval {path}: no finished '{case}' case")
     sha, ran = c.get("policy_sha256"), os.path.basename(str(c.get("policy") or ""))
     # summaries written before evaluate.py recorded the sha256 are matched by file name
-    if sha and sha not in shas or not sha and ran and ran != os.path.basename(policy_path):
+    if sha and not ran_this(c) or not sha and ran and ran != os.path.basename(policy_path):
         raise S.SolverError(f"--eval {path}: its '{case}' case ran {c.get('policy')}, not {policy_path}")
     opp = s["cases"].get("opposition", {})
     keys = ("dr", "dr_se", "net_saving", "t_window", "n_blocks", "block_time", "block_plateau", "u_tau",
@@ -84,7 +86,7 @@ def run(a: Args) -> int:
         label, sep, path = item.partition("=")
         if not sep or not label or not path:
             raise S.SolverError(f"--eval {item!r}: give LABEL=PATH")
-        shipped[label] = eval_entry(path, a.case, a.policy, shas)
+        shipped[label] = eval_entry(path, a.case, a.policy, shas, P.weights_sha256(net))
     meta = dict(meta, shipped_dr=shipped, shipped_from=S.project_path(a.policy),
                 shipped_from_sha256=sha, shipped_commit=S.git_commit())
     meta.pop("saved_at", None)                            # save_policy stamps the shipping time

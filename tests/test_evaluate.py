@@ -249,6 +249,10 @@ def test_end_to_end_then_analyze(inputs, run_dir, tmp_path):
         assert r["re_tau_eff"] == pytest.approx(r["u_tau"] / (1 / 2870.0), rel=1e-12)
     assert s["cases"]["noctrl"]["dr"] == 0.0 and s["cases"]["gru_marl"]["t_window"] == pytest.approx(3 * T_ACT)
     assert s["cases"]["es"]["saturated_fraction"] is not None
+    for name in ("gru_marl", "es"):   # each learnt case names the weights it ran, whatever file held them
+        assert s["cases"][name]["policy_weights_sha256"] == P.weights_sha256(P.load_policy(inputs / f"{name}.pt")[0])
+    assert s["cases"]["gru_marl"]["policy_weights_sha256"] != s["cases"]["es"]["policy_weights_sha256"]
+    assert s["cases"]["noctrl"]["policy_weights_sha256"] is None
     assert os.path.isfile(run_dir / "tab_dr.md") and "| ES |" in (run_dir / "tab_dr.md").read_text()
     assert not os.path.exists(run_dir / "checkpoint.pt")
     assert (run_dir / "es_log.jsonl").read_text() == (inputs / "es_log.jsonl").read_text()

@@ -395,7 +395,8 @@ def test_zero_mean_projection_exact_and_differentiable():
 
 def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_path):
     """benchmarks/ship_policy.py: the shipped file is the same network, its training metadata kept and
-    the evaluate.py numbers added; a summary whose learnt case ran another file is refused (exit 2)."""
+    the evaluate.py numbers added; a summary whose learnt case ran the same weights from another file is
+    this policy's, and one whose case ran other weights is refused (exit 2)."""
     import json
     import subprocess
     import sys
@@ -409,7 +410,8 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
 
     def summary(name, pol, case_name="gru_marl"):
         case = dict(status="ok", dr=0.25, dr_se=0.01, net_saving=0.24, t_window=100.0, n_blocks=8,
-                    policy=str(pol), policy_sha256=S.file_sha256(pol))
+                    policy=str(pol), policy_sha256=S.file_sha256(pol),
+                    policy_weights_sha256=policy.weights_sha256(policy.load_policy(pol)[0]))
         p = tmp_path / name
         p.write_text(json.dumps(dict(preset="mfu", grid=[64, 64, 100], git_commit="abc", config=dict(init="b.h5"),
                                      cases={case_name: case, "opposition": dict(status="ok", dr=0.2)})))
@@ -436,6 +438,16 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
                               f"paper={summary('copy.json', copy, 'mine')}"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert set(policy.load_policy(out)[1]["shipped_dr"]) == {"mfu", "paper"}
+    # the same weights saved again with other metadata (a later ES generation that kept its deployed
+    # candidate): another file, the same controller, so its evaluation is this policy's
+    resaved = tmp_path / "resaved.pt"
+    policy.save_policy(resaved, net, {"generations": 8})
+    assert S.file_sha256(resaved) != S.file_sha256(src)
+    assert policy.weights_sha256(policy.load_policy(resaved)[0]) == policy.weights_sha256(net)
+    r = subprocess.run(cmd + ["--eval", f"resaved={summary('resaved.json', resaved, 'es')}"], capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    assert policy.load_policy(out)[1]["shipped_dr"]["resaved"]["case"] == "es"
     before = out.read_bytes()
     r = subprocess.run(cmd + ["--eval", f"mfu={summary('bad.json', other)}"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.splitlines()) == 1 and "not " in r.stderr, r.stderr
