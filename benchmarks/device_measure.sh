@@ -27,8 +27,11 @@ PLAN=${PLAN:-paper:float32:1:compile+graph,paper:float64:1:compile+graph,paper:f
 NOCHECK=$([ "${CHECK:-1}" = 1 ] || echo --no-check)
 ISOLATE=$([ "${ISO:-0}" = 1 ] && echo "--isolate --row-timeout ${ROW_S:-240}")
 if [ -d runs/base ]; then
-  (cd runs/base && timeout ${BASE_S:-110} python benchmarks/solver_bench.py --no-check --isolate --row-timeout ${ROW_S:-240} \
-     --plan "${BASE_PLAN:-paper:float32:1:compile+graph}" --out $R/base > $R/base.log 2>&1); el "base rc=$?"
+  # the base rows run first on the machine and so pay its cold start (CUDA, Triton and inductor caches
+  # empty): one paper row did not finish in 115 s on a fresh H100, hence ROW_S a row by default
+  BP=${BASE_PLAN:-paper:float32:1:compile+graph}; NB=$(( $(tr -cd , <<< "$BP" | wc -c) + 1 ))
+  (cd runs/base && timeout ${BASE_S:-$(( NB * ${ROW_S:-240} ))} python benchmarks/solver_bench.py --no-check --isolate --row-timeout ${ROW_S:-240} \
+     --plan "$BP" --out $R/base > $R/base.log 2>&1); el "base rc=$?"
 fi
 if [ "${BENCH:-1}" = 1 ]; then
   timeout ${BENCH_S:-150} python benchmarks/solver_bench.py $NOCHECK $ISOLATE --plan "$PLAN" --out $R > $R/bench.log 2>&1; el "bench rc=$?"
