@@ -17,6 +17,10 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-runs/out}; R=${R:-$OUT/r}; mkdir -p $R runs/fields
 FIELD=${INIT:-runs/fields/paper_field.h5}
+CACHE=${CACHE:-runs/compile_cache.bin}   # torch.compile's portable cache (carry runs/compile_cache.bin.gz)
+if [ ! -f "$CACHE" ] && [ -f "$CACHE.gz" ]; then
+  gzip -dc "$CACHE.gz" > "$CACHE.part" && mv "$CACHE.part" "$CACHE" && echo "compile cache unpacked from $CACHE.gz"
+fi
 . benchmarks/paper_field.sh
 if [ ! -f "$FIELD" ]; then
   make_field "$FIELD" runs/fields/paper_field.log || exit 1
@@ -34,7 +38,8 @@ if [ -f $D/checkpoint.pt ]; then ARGS="--resume --run-name $NAME"; else
   ARGS="--preset ${PRESET:-paper} --init $FIELD --spinup-time 0 $POL ${CASES:+--cases $CASES} --run-name $NAME ${EXTRA:-}"; fi
 [ -n "${DEADLINE:-}" ] && STOP=$(( DEADLINE - $(date +%s) ))
 T0=$(date +%s)
-timeout -s TERM ${STOP:-540} python evaluate.py $ARGS --save-every 50 --no-progress >> $R/eval_full.log 2>&1
+timeout -s TERM ${STOP:-540} python evaluate.py $ARGS --save-every 50 --no-progress --compile-cache "$CACHE" \
+  >> $R/eval_full.log 2>&1
 echo "eval rc=$? after $(( $(date +%s) - T0 )) s"
 tail -3 $R/eval_full.log; cp $D/summary.json $D/tab_dr*.md $D/stats_*.h5 $R/ 2>/dev/null
 ls -la $R

@@ -12,7 +12,8 @@
 # A stage starts only when its estimate fits the time left: a generation GEN_EST (240 s), a part EVAL_EST
 # (300 s), each + FIELD_EST (200 s) while the machine has no field yet.
 # What comes back ($OUT, 8 files at most): es.tgz (the refinement's files, when it ran in this call),
-# eval_es.tgz / eval_gru.tgz (a part's summary.json, tab_dr.md, stats_<case>.h5 and log) and es_unreg.tgz.
+# eval_es.tgz / eval_gru.tgz (a part's summary.json, tab_dr.md, stats_<case>.h5 and log), es_unreg.tgz and
+# compile_cache.bin.gz (carry it to the next machine: carry=["runs/compile_cache.bin.gz"]).
 # The refinement resumes on a fresh machine from results/paper/es/; a part's checkpoint (whole flows) does not
 # come back, so a part cut by DEADLINE continues only on the same warm machine (a fresh one starts it again).
 # A CPU check: PRESET=demo FIELD_ARGS="--preset demo --bank data/demo_field.h5 --tile 1 1 --time 1 --device cpu"
@@ -23,6 +24,14 @@ set -uo pipefail
 OUT=${OUT:-runs/out}; MAX_GENS=${MAX_GENS:-8}; KEEP=${KEEP:-results/paper/es}; RUN=${RUN:-es_paper}
 EVKEEP=${EVKEEP:-results/paper/eval/parts}   # where keep_paper_finish.sh keeps each finished part
 mkdir -p "$OUT"
+# torch.compile's portable cache, unpacked from the carried runs/compile_cache.bin.gz by the stages, read by
+# each process and written back: it returns as $OUT/compile_cache.bin.gz (keep_paper_finish.sh puts it in runs/)
+pack_cache() {
+  [ -f runs/compile_cache.bin ] && [ "$(ls "$OUT" | wc -l)" -lt 8 ] \
+    && gzip -1 -c runs/compile_cache.bin > "$OUT/compile_cache.bin.gz"
+  return 0
+}
+trap pack_cache EXIT
 gens_done() {   # generations in an ES state file (0 without one)
   [ -f "$1" ] || { echo 0; return; }
   python -c "import sys, torch; print(torch.load(sys.argv[1], weights_only=True)['generation'])" "$1"

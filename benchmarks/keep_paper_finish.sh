@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Keep what one call of benchmarks/device_paper_finish.sh brought back (its $OUT folder):
 #   bash benchmarks/keep_paper_finish.sh FOLDER
+# compile_cache.bin.gz -> runs/ (not committed; the next call carries it);
 # es.tgz -> KEEP, results/paper/es/ by default (benchmarks/keep_es_chunk.sh: the state a fresh machine resumes from);
 # es_unreg.tgz -> KEEP_UNREG, results/paper/es_unreg/ by default (Appendix A's search);
 # eval_es.tgz / eval_gru.tgz -> the part's log appended to PARTS/<part>/eval.log (PARTS: results/paper/eval/parts);
@@ -19,6 +20,9 @@ fi
 if [ -f "$SRC/es_unreg.tgz" ]; then   # Appendix A's search
   T=$(mktemp -d); tar xzf "$SRC/es_unreg.tgz" -C "$T" && KEEP=${KEEP_UNREG:-results/paper/es_unreg} \
     bash benchmarks/keep_es_chunk.sh "$T"; rm -rf "$T"
+fi
+if [ -f "$SRC/compile_cache.bin.gz" ] && gzip -t "$SRC/compile_cache.bin.gz"; then   # not committed: carried
+  mkdir -p runs && install -m 644 "$SRC/compile_cache.bin.gz" runs/compile_cache.bin.gz && echo "compile cache: runs/compile_cache.bin.gz"
 fi
 for part in es gru; do   # a part of the evaluation: its log always, its files once it is complete
   [ -f "$SRC/eval_$part.tgz" ] || continue

@@ -17,6 +17,9 @@ and summary.json), which benchmarks/compare_mkm.py compares with Moser-Kim-Manso
 Launch (GPU; 300 time units in 145-163 s on one H100, two spin-ups, 4.1-4.6 ms a step with the statistics and monitoring):
     python benchmarks/make_paper_field.py                         # runs/fields/paper_field.h5 (+ .json, .jsonl)
     python benchmarks/make_paper_field.py --time 300 --every 5 --seed 0
+    python benchmarks/make_paper_field.py --compile-cache runs/compile_cache.bin   # kernels read, not built, on a
+        # fresh machine (the device scripts leave it off: a field made with other autotuned kernels may differ
+        # bit for bit, and the refinement compares candidates only within one field)
     python benchmarks/make_paper_field.py --device cpu --compile --threads 2 --time 100   # CPU, ~0.5 s a step
     python benchmarks/make_paper_field.py --preset demo --bank data/demo_field.h5 --tile 1 1 --time 2   # CPU check
 """
@@ -58,6 +61,7 @@ class Args:
     dtype: str = S.option("float32", "float32 or float64", choices=("float32", "float64"))
     threads: int = S.option(1, S.THREADS_HELP, type=num(int, lo=0))
     compile: bool = S.option(False, "torch.compile the stencils on the CPU as well (always on with CUDA)")
+    compile_cache: str = S.option("", S.COMPILE_CACHE_HELP)
 
 
 def tile_memory(u: torch.Tensor, ty: int, tx: int) -> dict:
@@ -100,6 +104,7 @@ def run(a: Args) -> int:
     ra = S.RunArgs(preset=a.preset, init=a.bank, tile=tuple(a.tile), batch=1, seed=a.seed, dtype=a.dtype,
                    compile=a.compile)
     t0 = time.time()
+    S.load_compile_cache(a.compile_cache)                # a fresh machine: kernels read, not built
     flow = S.initial_flow(ra, cfg, device, dtype)        # tiled, noise, projected, U_b held
     ty, tx = a.tile
     n = max(1, round(a.every / cfg.dt))
@@ -155,6 +160,7 @@ def run(a: Args) -> int:
                    late_mean={k: float(np.mean([r[k] for r in late])) for k in late[0] if k != "t"},
                    memory=rows)
     S.write_json(stem + ".json", summary)
+    S.save_compile_cache(a.compile_cache)
     print(json.dumps({k: v for k, v in summary.items() if k != "memory"}))
     return 0
 
