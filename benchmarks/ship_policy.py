@@ -9,8 +9,9 @@ The training metadata (command, commit, env_actuations, updates, ...) is kept as
 summary is the one that ran this very file (by sha256) or the same weights in another file (by
 policy.weights_sha256, e.g. the deployed policy saved again by a later generation that kept it; --case
 names it instead); an --eval whose case ran other weights (its sha256s, else its file name) is refused:
-the numbers would not be this policy's. A summary of the copy already shipped at OUT from this same file counts as this file's, so a
-shipped policy gains the evaluations run on it by shipping again with all its --eval.
+the numbers would not be this policy's. A summary of the copy already shipped at OUT from this same file
+counts as this file's, so a shipped policy gains the evaluations run on it by shipping again with all its
+--eval.
 A JSON twin (OUT with .json) holds the metadata for a reader without torch.
 
 Launch:
