@@ -65,9 +65,6 @@ refine() {   # the generations left, each started only when its estimate (GEN_ES
   fi
   [ "$DONE" -ge "$MAX_GENS" ] || { echo "refinement at generation $DONE of $MAX_GENS: the next call goes on"; exit 0; }
 }
-weights() {   # policy.weights_sha256 of a policy file: the controller, whatever metadata the file holds
-  python -c "import sys, policy as P; print(P.weights_sha256(P.load_policy(sys.argv[1])[0]))" "$1"
-}
 part_done() {   # finished on this machine (its files came back with that call), else kept from an earlier call;
   # part es only if it ran the weights deployed now (a later generation may deploy another candidate)
   local s=runs/eval_$1/summary.json ran
@@ -75,17 +72,20 @@ part_done() {   # finished on this machine (its files came back with that call),
   [ -f "$s" ] || return 1
   [ "$1" = es ] || return 0
   ran=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['cases']['es'].get('policy_weights_sha256') or '')" "$s")
-  { [ -z "$ran" ] || [ "$ran" = "$(weights "$POL")" ]; } && return 0
+  { [ -z "$ran" ] || [ "$ran" = "$W" ]; } && return 0
   echo "evaluation part es ran other weights than $POL deploys now: it runs again"; return 1
 }
 evaluate_parts() {   # part es, then part gru, each started only when its estimate (EVAL_EST) fits the time left
   POL=runs/$RUN/policy_deployed.pt; [ -f "$POL" ] || POL=$KEEP/policy_deployed.pt
+  # the controller, whatever metadata its file holds: part_done compares it with what a kept part es ran
+  W=$(python -c "import sys, policy as P; print(P.weights_sha256(P.load_policy(sys.argv[1])[0]))" "$POL")
   local part need LEFT CASES F
   for part in es gru; do
     part_done $part && continue
-    if [ -f "runs/eval_$part/checkpoint.pt" ] && [ "$part" = es ] \
-       && [ "$(cat runs/eval_es.weights 2>/dev/null)" != "$(weights "$POL")" ]; then
-      echo "the cut part es ran other weights than $POL deploys now: it starts again"; rm -rf runs/eval_es
+    # evaluate.py resumes only with the very policy file it started with (its sha256)
+    if [ -f runs/eval_es/checkpoint.pt ] && [ "$part" = es ] \
+       && [ "$(cat runs/eval_es.policy_sha 2>/dev/null)" != "$(sha256sum < "$POL")" ]; then
+      echo "the cut part es ran another file than $POL: it starts again"; rm -rf runs/eval_es
     fi
     need=${EVAL_EST:-300}; [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
     [ -f "runs/eval_$part/checkpoint.pt" ] && need=60   # resumes on this machine
@@ -93,7 +93,7 @@ evaluate_parts() {   # part es, then part gru, each started only when its estima
     if [ "$LEFT" -lt "$need" ]; then echo "evaluation part $part needs ~$need s, $LEFT s left: the next call runs it"; exit 0; fi
     case $part in es) CASES=noctrl,opposition,es ;; gru) CASES=noctrl,gru_marl ;; esac
     F=""; [ -f "runs/eval_$part/checkpoint.pt" ] || F=--overwrite   # a part that never checkpointed starts afresh
-    [ -n "$F" ] && [ "$part" = es ] && weights "$POL" > runs/eval_es.weights
+    [ -n "$F" ] && [ "$part" = es ] && sha256sum < "$POL" > runs/eval_es.policy_sha
     echo "evaluation part $part ($CASES; $LEFT s left)"
     rm -rf "runs/part_out/$part" && mkdir -p "runs/part_out/$part"
     ES_POLICY=$POL GRU_MARL=${GRU_MARL:-policies/gru_marl_mfu.pt} CASES=$CASES RUN=eval_$part R=runs/part_out/$part \
