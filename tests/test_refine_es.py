@@ -164,7 +164,9 @@ def test_time_budget_under_torchrun_stops_every_rank_after_the_same_generation(t
 
 
 def test_bad_input_under_torchrun_is_one_line_error_and_nonzero_exit(tiny_field):
-    """Every rank says what is wrong in one line and the launch fails (no rank left in a collective)."""
+    """A rank says what is wrong in one line and the launch fails (no rank left in a collective).
+    The inputs are checked before any process group forms, so no rank waits on another; torchrun
+    stops the other ranks once the first exits, so how many ranks get to print is a race."""
     d = tiny_field
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29579",
            *es_cmd(d, "two_bad")[1:]]
@@ -172,7 +174,8 @@ def test_bad_input_under_torchrun_is_one_line_error_and_nonzero_exit(tiny_field)
     r = subprocess.run(cmd, cwd=d, env=ENV, capture_output=True, text=True, timeout=300)
     assert r.returncode != 0
     said = [x for x in (r.stdout + r.stderr).splitlines() if x.startswith("error: initial field not found")]
-    assert len(said) == 2, r.stderr[-2000:]
+    assert 1 <= len(said) <= 2, r.stderr[-2000:]
+    assert "ESError" not in r.stdout + r.stderr, r.stderr[-2000:]     # said, not a traceback of ours
 
 
 def test_nan_candidate_gets_worst_rank_and_run_goes_on(tiny_field, monkeypatch, capsys):
