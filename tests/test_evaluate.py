@@ -570,3 +570,31 @@ def test_evaluation_in_parts_merges_to_the_four_case_run(inputs, run_dir, tmp_pa
     assert M.main([str(a), str(d), "--out", str(tmp_path / "bad")]) == 2
     assert M.main([str(a), str(d), "--out", str(tmp_path / "ok"), "--allow-other-fields"]) == 0
     assert summary(tmp_path / "ok")["same_field"] is False and m["same_field"] is True
+
+
+def test_window_dr_compares_the_first_window_with_the_whole(tmp_path):
+    """benchmarks/window_dr.py: DR over the first W t.u. against the non-actuated run over the same
+    times, and over the whole window against its whole window; a run shorter than W is a one-line error."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    t = 3.6 + 0.425 * np.arange(100)
+    case = np.where(t <= t[0] + 10 + 1e-9, -0.0035, -0.003)        # DR 12.5 % early, 25 % after
+    dirs = []
+    for m in range(2):
+        d = tmp_path / f"m{m}"
+        d.mkdir()
+        for name, p in (("noctrl", np.full_like(t, -0.004)), ("es", case * (1 + 0.01 * m))):
+            with h5py.File(d / f"stats_{name}.h5", "w") as f:
+                f["timeseries/t"], f["timeseries/dpdx"] = t, p
+        dirs.append(str(d))
+    out = tmp_path / "w.json"
+    cmd = [sys.executable, str(root / "benchmarks" / "window_dr.py"), *dirs, "--window", "10"]
+    p = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(out.read_text())
+    assert r["starts"][0]["dr_window"] == pytest.approx(0.125)
+    n_early = int((t <= t[0] + 10 + 1e-9).sum())
+    assert r["starts"][0]["dr_whole"] == pytest.approx(1 - (n_early * 0.0035 + (100 - n_early) * 0.003) / 100 / 0.004)
+    assert r["pooled"]["dr_window"]["mean"] == pytest.approx(1 - 0.0035 * 1.005 / 0.004)
+    p = subprocess.run(cmd[:-1] + ["100"], capture_output=True, text=True)
+    assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "shorter than the window" in p.stderr
