@@ -6,7 +6,8 @@
 # es_unreg.tgz -> KEEP_UNREG, results/paper/es_unreg/ by default (Appendix A's search);
 # eval_es.tgz / eval_gru.tgz -> the part's log appended to PARTS/<part>/eval.log (PARTS: results/paper/eval/parts);
 #   once the part is complete, its summary.json, tab_dr.md and stats_<case>.h5 (~3 MB each, analyze.py's input)
-#   into PARTS/<part>/. Once both parts are kept, benchmarks/merge_eval.py joins them into RUNDIR
+#   into PARTS/<part>/ (part es also gets window_vs_whole.json, benchmarks/window_dr.py). Once both parts are
+#   kept, benchmarks/merge_eval.py joins them into RUNDIR
 #   (runs/eval_paper), its summary.json and tab_dr.md go to results/paper/eval/, and analyze.py writes
 #   results/paper/eval/{figures,tables}.
 set -euo pipefail
@@ -32,6 +33,10 @@ for part in es gru; do   # a part of the evaluation: its log always, its files o
     install -m 644 "$T/summary.json" "$T/tab_dr.md" "$T"/stats_*.h5 "$P/"
     [ -f "$T/paper_field.json" ] && install -m 644 "$T/paper_field.json" "$P/"
     echo "kept: evaluation part $part in $P"
+    if [ "$part" = es ]; then   # the ES candidate's first-window DR (what it was ranked by) against its 500 t.u.
+      python benchmarks/window_dr.py "$P" --case es --out "$P/window_vs_whole.json" > /dev/null \
+        || echo "window_dr.py failed on $P (left out)" >&2
+    fi
   else
     echo "evaluation part $part not complete yet: log appended to $P/eval.log"
   fi
