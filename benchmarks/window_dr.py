@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import policy as P  # noqa: E402
 import solver as S  # noqa: E402
 from pool_members import mean_se  # noqa: E402
 
@@ -33,13 +34,13 @@ def window_dr(folder, case, window):
     """(first-window DR, whole-window DR, t0, t1 of the first window, samples in it) of one run folder."""
     t0, p0 = series(os.path.join(folder, "stats_noctrl.h5"))
     t, p = series(os.path.join(folder, f"stats_{case}.h5"))
-    end = t[0] + window + 1e-9 * max(1.0, window)
-    w, w0 = t <= end, t0 <= end
-    if t[-1] < t[0] + window - 1e-9 or t0[-1] < t[0] + window - 1e-9:
+    eps = 1e-9 * max(1.0, window)                       # sample times are sums of float steps
+    w, w0 = t <= t[0] + window + eps, t0 <= t[0] + window + eps
+    if min(t[-1], t0[-1]) < t[0] + window - eps:
         raise ValueError(f"{folder}: the runs are shorter than the window of {window} t.u.")
     if w.sum() != w0.sum() or not np.allclose(t[w], t0[w0]):
         raise ValueError(f"{folder}: {case} and noctrl were not sampled at the same times")
-    return (float(1 - p[w].mean() / p0[w0].mean()), float(1 - p.mean() / p0.mean()),
+    return (float(P.drag_reduction(p[w].mean(), p0[w0].mean())), float(P.drag_reduction(p.mean(), p0.mean())),
             float(t[w][0]), float(t[w][-1]), int(w.sum()))
 
 
