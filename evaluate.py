@@ -701,7 +701,10 @@ def write_stats_h5(path, attrs, data, gattrs):
             for k, v in attrs.items():
                 h.attrs[k] = v
             for k, v in data.items():
-                h.create_dataset(k, data=np.asarray(v))
+                a = np.asarray(v)
+                # lossless: the snapshot planes are most of the file and halve under shuffle + gzip
+                z = dict(compression="gzip", compression_opts=4, shuffle=True) if a.size >= 1024 else {}
+                h.create_dataset(k, data=a, **z)
             for g, d in gattrs.items():
                 for k, v in d.items():
                     h[g].attrs[k] = v

@@ -598,3 +598,29 @@ def test_window_dr_compares_the_first_window_with_the_whole(tmp_path):
     assert r["pooled"]["dr_window"]["mean"] == pytest.approx(1 - 0.0035 * 1.005 / 0.004)
     p = subprocess.run(cmd[:-1] + ["100"], capture_output=True, text=True)
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "shorter than the window" in p.stderr
+
+
+def test_repack_stats_keeps_every_value_and_compresses(tmp_path):
+    """benchmarks/repack_stats.py: a stats file written before the compression is rewritten as
+    evaluate.py writes it now (shuffle + gzip), every attribute, group attribute and array unchanged
+    (NaNs included); a missing file is a one-line error."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    f = tmp_path / "stats_x.h5"
+    rng = np.random.default_rng(0)
+    snap = rng.standard_normal((2, 32, 32))
+    with h5py.File(f, "w") as h:
+        h.attrs["dr"], h.attrs["saturated_fraction"] = 0.25, np.nan
+        h["snapshots/u"], h["timeseries/t"] = snap, np.arange(5.0)
+        h["policy_map/mean_action"], h["pdf/joint"] = np.full((3, 3), np.nan), np.ones((4, 4))
+        h["pdf"].attrs["note"] = "density"
+    cmd = [sys.executable, str(root / "benchmarks" / "repack_stats.py")]
+    p = subprocess.run(cmd + [str(f)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    with h5py.File(f, "r") as h:
+        assert np.array_equal(h["snapshots/u"][()], snap) and h["snapshots/u"].compression == "gzip"
+        assert h["timeseries/t"].compression is None                    # small arrays stay plain
+        assert h.attrs["dr"] == 0.25 and np.isnan(h.attrs["saturated_fraction"])
+        assert np.isnan(h["policy_map/mean_action"][()]).all() and h["pdf"].attrs["note"] == "density"
+    p = subprocess.run(cmd + [str(tmp_path / "none.h5")], capture_output=True, text=True)
+    assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "no file" in p.stderr
