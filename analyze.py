@@ -57,7 +57,9 @@ grey and labelled with its attr 'label'.
     pdf/joint (nb, nb): probability density of (u'+, w'+) at z_d, axis 0 = u'+ bin, axis 1 = w'+ bin
     (np.histogram2d(u, w) order), integrating to 1; pdf/quadrant (4,): contributions of Q1..Q4 to
     <u'w'>+ (summing to <u'w'>+ at z_d); pdf/occupation (4,): fraction of samples per quadrant.
-    Q1 u'>0,w'>0; Q2 u'<0,w'>0 (ejections); Q3 u'<0,w'<0; Q4 u'>0,w'<0 (sweeps).
+    Q1 u'>0,w'>0; Q2 u'<0,w'>0 (ejections); Q3 u'<0,w'<0; Q4 u'>0,w'<0 (sweeps). Spectra, PDF and
+    quadrants are sampled with the profiles (every phase of the actuation hold); optional
+    pdf/quadrant_sensed, occupation_sensed (4,): the same at the instants the controllers sense.
   policy_map/u_edges, w_edges (nb+1, code units of u', w' at z_d); policy_map/mean_action (nb, nb):
     mean wall velocity w_w per bin, axis 0 = u' bin, axis 1 = w' bin, NaN where empty;
     policy_map/count (nb, nb); group attrs corr_u, corr_w (correlation of w_w with u', w').
@@ -1227,21 +1229,31 @@ def tab_quadrant(cases, cfg, w: Writer):
     ok = [c for c in cases.values() if c.has("pdf/quadrant")]
     if not ok:
         return "no pdf/quadrant"
-    rows = []
+    rows, old = [], False
     for c in ok:
         q = np.asarray(c.data["pdf/quadrant"], float)
-        rows.append([_label_cell(c)] + [c_num(x, "+.3f") for x in q] + [c_num(float(q.sum()), "+.3f")])
+        qs = np.asarray(c.data["pdf/quadrant_sensed"], float).sum() if c.has("pdf/quadrant_sensed") else np.nan
+        label = _label_cell(c)
+        if not c.has("pdf/quadrant_sensed"):   # an older file: its quadrants are those at the sensing instants
+            old, label = True, cell(c.label + " †", _tex_escape(c.label) + r" $\dagger$", c.name)
+        rows.append([label] + [c_num(x, "+.3f") for x in q]
+                    + [c_num(float(q.sum()), "+.3f"), c_num(float(qs), "+.3f")])
+    dag = (" † marks a file from before the phase-averaged sampling: its quadrants are at the sensing instants."
+           if old else "")
     zd = [c.a("z_det") * c.u_tau / c.nu for c in ok]
     zd_s = f"{np.nanmean(zd):.1f}" if np.any(np.isfinite(zd)) else "?"
     Table("tab_quadrant", "tab:quadrant",
           f"Quadrant contributions to the inner-scaled Reynolds shear stress at the detection plane "
-          f"(z_d+ ~ {zd_s}), each case scaled by its own friction velocity. Q2 are ejections and Q4 sweeps.",
-          ["case", "Q1", "Q2 (ej.)", "Q3", "Q4 (sw.)", "<u'w'>+"],
-          ["case", "Q1", "Q2 (ej.)", "Q3", "Q4 (sw.)", r"$\langle u'w'\rangle^+$"],
-          ["case", "q1", "q2", "q3", "q4", "uw_plus"], rows,
+          f"(z_d+ ~ {zd_s}), each case scaled by its own friction velocity. Q2 are ejections and Q4 sweeps. "
+          "The last column is <u'w'>+ at the instants the controllers sense (– where not recorded); the "
+          "others average every phase of the actuation hold." + dag,
+          ["case", "Q1", "Q2 (ej.)", "Q3", "Q4 (sw.)", "<u'w'>+", "<u'w'>+ sensed"],
+          ["case", "Q1", "Q2 (ej.)", "Q3", "Q4 (sw.)", r"$\langle u'w'\rangle^+$", r"sensed"],
+          ["case", "q1", "q2", "q3", "q4", "uw_plus", "uw_plus_sensed"], rows,
           r"Quadrant contributions to the inner-scaled Reynolds shear stress at the detection plane "
           rf"$z_d^+\simeq{zd_s}$, each case scaled by its own friction velocity. Q2 are ejections and Q4 "
-          r"sweeps.").write(w)
+          r"sweeps. The last column is $\langle u'w'\rangle^+$ at the instants the controllers sense."
+          + dag.replace("†", r"$\dagger$")).write(w)
 
 
 def tab_policy(cases, cfg, w: Writer):

@@ -45,8 +45,10 @@ Outputs (RUNS_DIR/NAME/, runs/NAME by default; every file written atomically, te
 Definitions (code units: H = U_b = rho = 1; <.> = plane and window average):
     DR = 1 - <dpdx>/<dpdx>_0; u_tau = sqrt(<tau_w>) from each flow's own mean wall shear;
     Re_tau_eff = u_tau/nu; P_p = -<dpdx U_b>; W_w = -<w_w p_wall> (the solver's wall_power, the
-    paper's Eq. powers); KE flux <w_w^3>/2 (reported, not part of E); E = P_p + W_w/H; net saving
-    (E_0 - E)/E_0; momentum residual |<tau_w> + <dpdx> H| / (-<dpdx> H).
+    formula of the paper's Eq. powers); KE flux <w_w^3>/2 (reported, not part of E); E = P_p - W_w/H,
+    the work the actuation does on the fluid (+<w_w p_wall> = -W_w by the solver's KE budget)
+    charged, as the paper means it (policy.expenditure); net saving (E_0 - E)/E_0; momentum
+    residual |<tau_w> + <dpdx> H| / (-<dpdx> H).
     Scalars are per-step values from the solver averaged over each actuation interval (50 steps);
     those interval means are the time series and the samples of the standard error.
     Block standard error: non-overlapping blocks of L samples, L = max(--block-min (default one
@@ -57,8 +59,14 @@ Definitions (code units: H = U_b = rho = 1; <.> = plane and window average):
     The noctrl uncertainty is propagated into every DR s.e., treating the two windows as
     independent (they share only the initial field, forgotten after the settling period):
     se(DR)^2 = (se/<dpdx>_0)^2 + (<dpdx> se_0 / <dpdx>_0^2)^2. The noctrl row reports se_0/|<dpdx>_0|.
-Detection-plane statistics are sampled once per actuation, at the moment the controllers sense
-(u', w') and set w_w (which is then held for the interval). Co-location: u' is sensed on x faces,
+Detection-plane statistics of the flow (joint PDF, quadrants, spectra) are sampled with the mean
+profiles, every --stats-every solver steps. That number must be 1 or coprime with
+--steps-per-actuation, so that the samples fall evenly on every phase of the actuation hold: a
+controller that holds its wall field for 50 steps leaves the flow at the instant it senses unlike
+its time average (the GRU-MARL actor's <u'w'>+ at the plane is ~2x the time average there). What the
+controllers do with what they sense (policy map, correlations of w_w with u' and w', the actions, the
+snapshots) is sampled once per actuation, at the moment they sense (u', w') and set w_w (then held
+for the interval); so are the quadrants of pdf/quadrant_sensed. Co-location: u' is sensed on x faces,
 w' and w_w at cell centres in x and y; for every joint statistic (PDF, quadrants, policy map,
 correlations) u' is averaged to the cell centre, u'_c = (u'_i + u'_{i-1})/2, as the solver's
 Statistics does; spectra and snapshots use u' as sensed. (u' and w' sit half a cell apart in z
@@ -157,7 +165,9 @@ class Config:
                              "as in the ES")
     window_learnt: float = S.option(500.0, "averaging window of the learnt controllers, time units after settling")
     window_baseline: float = S.option(100.0, "averaging window of noctrl and opposition, time units after settling")
-    stats_every: int = S.option(10, "solver steps between samples of the mean profiles")
+    stats_every: int = S.option(11, "solver steps between samples of the mean profiles and of the detection plane's "
+                                "PDF, quadrants and spectra; 1 or coprime with --steps-per-actuation, so that every "
+                                "phase of the actuation hold is sampled alike")
     block_min: float = S.option(15.6, "shortest block of the DR standard error, time units (one eddy turnover "
                                 "h/u_tau)")
     pdf_bins: int = S.option(80, "bins per axis of the joint PDF of (u', w')")
@@ -221,6 +231,10 @@ def check_settings(cfg: Config):
     if cfg.opposition_every < 0 or (cfg.opposition_every and cfg.steps_per_actuation % cfg.opposition_every):
         raise EvalError(f"--opposition-every {cfg.opposition_every} must divide --steps-per-actuation "
                         f"{cfg.steps_per_actuation}")
+    if cfg.stats_every > 1 and math.gcd(cfg.stats_every, cfg.steps_per_actuation) > 1:
+        raise EvalError(f"--stats-every {cfg.stats_every} shares a factor with --steps-per-actuation "
+                        f"{cfg.steps_per_actuation}: the samples would see only some phases of the actuation "
+                        "hold; choose 1 or a number coprime with it (e.g. 11)")
     for k in ("window_learnt", "window_baseline", "block_min", "pdf_range_u", "pdf_range_w",
               "map_range_u", "map_range_w"):
         if not 0 < getattr(cfg, k) < math.inf:
@@ -307,9 +321,11 @@ class Accumulators:
             dp=z(n_cases, 2),                         # running (sum dpdx, count) in the window: progress bar
             prof=z(n_cases, len(S.Statistics.NAMES), nz), prof_n=z(n_cases),
             mom=z(n_cases, len(self.MOMENTS)),
-            quad=z(n_cases, 4), quad_n=z(n_cases, 4),
+            # the flow at the detection plane, sampled with the profiles (flow_plane_sums): (points, u'^2, w'^2, u'w')
+            pmom=z(n_cases, 4), quad=z(n_cases, 4), quad_n=z(n_cases, 4),
             spec=z(n_cases, 2, ny, nx // 2 + 1),
             pdf=z(n_cases, nb * nb + 1),              # last entry: samples outside the bins
+            quad_s=z(n_cases, 4), quad_s_n=z(n_cases, 4),   # the quadrants at the sensing instants
             map_n=z(n_cases, nm * nm + 1), map_sum=z(n_cases, nm * nm + 1),
             act_hist=z(n_cases, nh), act_stats=z(n_cases, 3),   # (count, sum a, count |a| > 0.99)
             snaps=torch.zeros((n_cases, max(n_snap, 1), 3, ny, nx), dtype=snap_dtype, device=device),
@@ -318,7 +334,7 @@ class Accumulators:
     TS_KEYS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "pumping_power", "cfl")
 
     def add_interval(self, it, rows, mask, log, stats):
-        """The solver's per-step scalars of one actuation interval, and the profile samples
+        """The solver's per-step scalars of one actuation interval, and the profile and plane samples
         Statistics took during it (its sums are moved here and zeroed)."""
         t = self.t
         vals = torch.stack([log[k].mean(0) for k in self.TS_KEYS[:5]]
@@ -329,10 +345,14 @@ class Accumulators:
         sums, n = stats.pop()
         t["prof"].index_add_(0, rows, torch.where(mask[:, None, None], sums, 0.0))
         t["prof_n"].index_add_(0, rows, mask.double() * n)
+        for k, v in stats.pop_plane().items():
+            t[k].index_add_(0, rows, torch.where(mask.view(-1, *[1] * (v.dim() - 1)), v, 0.0))
 
     def add_plane(self, rows, mask, u_d, w_d, ww, a=None):
-        """One detection-plane sample per member: u_d, w_d sensed fluctuations (B, Ny, Nx), ww the
-        wall velocity they produced, a the raw decisions (B, Py, Px) (NaN / None for baselines)."""
+        """One sensing-instant sample per member: u_d, w_d sensed fluctuations (B, Ny, Nx), ww the
+        wall velocity they produced, a the raw decisions (B, Py, Px) (NaN / None for baselines):
+        the moments and the policy map of what the controllers do, the actions, and the quadrants as
+        sensed. The flow's own plane statistics come through add_interval (flow_plane_sums)."""
         t, bins = self.t, self.bins
         u, w, q = u_d.double(), w_d.double(), ww.double()
         uc = 0.5 * (u + torch.roll(u, 1, -1))        # x face -> cell centre, beside w' and w_w
@@ -341,26 +361,14 @@ class Accumulators:
         mom = torch.stack([mask.double() * (ny * nx), red(uc), red(w), red(q), red(uc * uc), red(w * w),
                            red(q * q), red(uc * w), red(q * uc), red(q * w)], 1)
         t["mom"].index_add_(0, rows, mom)
-        # quadrants from exact sums (ties u' = 0 or w' = 0 go to the positive side)
-        pu, pw = uc >= 0, w >= 0
-        quads = (pu & pw, ~pu & pw, ~pu & ~pw, pu & ~pw)
-        prod = uc * w
-        t["quad"].index_add_(0, rows, torch.stack([red(torch.where(Q, prod, 0.0)) for Q in quads], 1))
-        t["quad_n"].index_add_(0, rows, torch.stack([red(Q.double()) for Q in quads], 1))
-        # spectra of u' (as sensed) and w', |FFT|^2 normalised so that the full sum is the variance
-        F = torch.fft.rfft2(torch.stack([u, w], 1)) / (ny * nx)
-        t["spec"].index_add_(0, rows, torch.where(mask[:, None, None, None], F.real**2 + F.imag**2, 0.0))
-        # histograms over fixed code-unit bins, [u' bin, w' bin] order (np.histogram2d(u, w))
-        ones = mask.double()[:, None, None].expand_as(uc)
-        for key, nb, ru, rw in (("pdf", bins["pdf_bins"], bins["pdf_u"], bins["pdf_w"]),
-                                ("map", bins["map_bins"], bins["map_u"], bins["map_w"])):
-            idx = _bin2d(uc, w, ru, rw, nb) + rows[:, None, None] * (nb * nb + 1)
-            if key == "pdf":
-                t["pdf"].view(-1).index_add_(0, idx.reshape(-1), ones.reshape(-1))
-            else:
-                t["map_n"].view(-1).index_add_(0, idx.reshape(-1), ones.reshape(-1))
-                src = torch.where(mask[:, None, None], q, 0.0)
-                t["map_sum"].view(-1).index_add_(0, idx.reshape(-1), src.reshape(-1))
+        qs, qn = _quadrant_sums(uc, w)
+        t["quad_s"].index_add_(0, rows, torch.where(mask[:, None], qs, 0.0))
+        t["quad_s_n"].index_add_(0, rows, torch.where(mask[:, None], qn, 0.0))
+        # the conditional policy map over fixed code-unit bins, [u' bin, w' bin] order
+        nb = bins["map_bins"]
+        idx = _bin2d(uc, w, bins["map_u"], bins["map_w"], nb) + rows[:, None, None] * (nb * nb + 1)
+        t["map_n"].view(-1).index_add_(0, idx.reshape(-1), mask.double()[:, None, None].expand_as(uc).reshape(-1))
+        t["map_sum"].view(-1).index_add_(0, idx.reshape(-1), torch.where(mask[:, None, None], q, 0.0).reshape(-1))
         if a is not None:
             a = a.double()
             ok = torch.isfinite(a) & mask[:, None, None]
@@ -383,6 +391,58 @@ class Accumulators:
             v.copy_(state[k].to(v.device, v.dtype))
 
 
+def _quadrant_sums(uc, w):
+    """(sum of u'w' in Q1..Q4, points in Q1..Q4), each (B, 4) float64; ties u' = 0 or w' = 0 go to the
+    positive side."""
+    pu, pw = uc >= 0, w >= 0
+    quads = (pu & pw, ~pu & pw, ~pu & ~pw, pu & ~pw)
+    prod = uc * w
+    return (torch.stack([torch.where(Q, prod, 0.0).sum((-2, -1)) for Q in quads], 1),
+            torch.stack([Q.double().sum((-2, -1)) for Q in quads], 1))
+
+
+def flow_plane_sums(u_d, w_d, bins):
+    """The flow's detection-plane statistics of one sample, per member, as sums (float64): pmom (B, 4)
+    = (points, u'^2, w'^2, u'w'), quad and quad_n (B, 4), the spectra of u' (as sensed) and w' (B, 2,
+    Ny, Nx/2+1; |FFT|^2 normalised so that the full sum is the variance), and the joint-PDF counts
+    (B, nb^2 + 1) over fixed code-unit bins in np.histogram2d(u, w) order, the last entry the samples
+    outside. u' is averaged from x faces to cell centres, beside w', for all but the spectra."""
+    u, w = u_d.double(), w_d.double()
+    uc = 0.5 * (u + torch.roll(u, 1, -1))
+    B, ny, nx = u.shape
+    pmom = torch.stack([torch.full((B,), float(ny * nx), dtype=u.dtype, device=u.device),
+                        (uc * uc).sum((-2, -1)), (w * w).sum((-2, -1)), (uc * w).sum((-2, -1))], 1)
+    quad, quad_n = _quadrant_sums(uc, w)
+    F = torch.fft.rfft2(torch.stack([u, w], 1)) / (ny * nx)
+    nb = bins["pdf_bins"]
+    idx = _bin2d(uc, w, bins["pdf_u"], bins["pdf_w"], nb) + torch.arange(B, device=u.device)[:, None, None] * (nb * nb + 1)
+    pdf = torch.zeros(B * (nb * nb + 1), dtype=u.dtype, device=u.device)
+    pdf.index_add_(0, idx.reshape(-1), torch.ones(idx.numel(), dtype=u.dtype, device=u.device))
+    return dict(pmom=pmom, quad=quad, quad_n=quad_n, spec=F.real**2 + F.imag**2, pdf=pdf.view(B, -1))
+
+
+class PlaneStatistics(S.Statistics):
+    """solver.Statistics, and with each profile sample the flow's detection-plane statistics
+    (flow_plane_sums), summed per member until pop_plane()."""
+
+    def __init__(self, flow, bins):
+        self.bins = bins
+        super().__init__(flow)
+
+    def reset(self):
+        super().reset()
+        self.plane = {}
+
+    def accumulate(self):
+        super().accumulate()
+        for k, v in flow_plane_sums(*self.flow.detection_plane(), self.bins).items():
+            self.plane[k] = self.plane[k] + v if k in self.plane else v
+
+    def pop_plane(self) -> dict:
+        out, self.plane = self.plane, {}
+        return out
+
+
 def _bin2d(u, w, ru, rw, nb):
     """Flat bin u_bin * nb + w_bin over [-ru, ru] x [-rw, rw], nb bins each; nb*nb outside (or NaN)."""
     iu = torch.floor((u + ru) * (nb / (2 * ru)))
@@ -400,7 +460,9 @@ def plane_results(acc: Accumulators, c: int, u_tau: float, nx: int, ny: int, lx:
     n = m["n"]
     E = {k: v / n if n > 0 else v * np.nan for k, v in m.items() if k != "n"}
     data, gattrs = {}, {}
-    n_planes = n / (nx * ny)
+    pn = t["pmom"][0]                                 # plane points sampled with the profiles
+    pm = t["pmom"] / pn if pn > 0 else t["pmom"] * np.nan
+    n_planes = pn / (nx * ny)
     data["spectra/kx"] = 2 * np.pi / lx * np.arange(nx // 2 + 1)
     data["spectra/ky"] = 2 * np.pi / ly * np.arange(ny // 2 + 1)
     for j, comp in enumerate(("uu", "ww")):
@@ -413,12 +475,17 @@ def plane_results(acc: Accumulators, c: int, u_tau: float, nx: int, ny: int, lx:
     we = np.linspace(-b["pdf_w"], b["pdf_w"], nb + 1) / u_tau
     data["pdf/u_edges"], data["pdf/w_edges"] = ue, we
     data["pdf/joint"] = counts / (n_in * np.diff(ue)[0] * np.diff(we)[0]) if n_in > 0 else counts * np.nan
-    data["pdf/quadrant"] = t["quad"] / n / u_tau**2 if n > 0 else t["quad"] * np.nan
-    data["pdf/occupation"] = t["quad_n"] / n if n > 0 else t["quad_n"] * np.nan
-    gattrs["pdf"] = dict(outside_fraction=float(t["pdf"][-1] / n) if n > 0 else float("nan"),
-                         uw_plus=float(E["uw"] / u_tau**2), u_rms_plus=float(np.sqrt(E["u2"]) / u_tau),
-                         w_rms_plus=float(np.sqrt(E["w2"]) / u_tau),
-                         note="u' averaged to cell centres (co-located with w'); density of the in-range samples")
+    data["pdf/quadrant"] = t["quad"] / pn / u_tau**2 if pn > 0 else t["quad"] * np.nan
+    data["pdf/occupation"] = t["quad_n"] / pn if pn > 0 else t["quad_n"] * np.nan
+    data["pdf/quadrant_sensed"] = t["quad_s"] / n / u_tau**2 if n > 0 else t["quad_s"] * np.nan
+    data["pdf/occupation_sensed"] = t["quad_s_n"] / n if n > 0 else t["quad_s_n"] * np.nan
+    gattrs["pdf"] = dict(outside_fraction=float(t["pdf"][-1] / pn) if pn > 0 else float("nan"),
+                         uw_plus=float(pm[3] / u_tau**2), u_rms_plus=float(np.sqrt(pm[1]) / u_tau),
+                         w_rms_plus=float(np.sqrt(pm[2]) / u_tau), uw_plus_sensed=float(E["uw"] / u_tau**2),
+                         planes=float(n_planes), planes_sensed=float(n / (nx * ny)),
+                         note="u' averaged to cell centres (co-located with w'); density of the in-range samples; "
+                              "joint PDF, quadrants and spectra sampled with the profiles, at every phase of the "
+                              "actuation hold; *_sensed: at the instants the controllers sense")
     if controlled:
         nm = b["map_bins"]
         cnt = t["map_n"][: nm * nm].reshape(nm, nm)
@@ -606,11 +673,13 @@ def make_controller(case: Case, cfg: Config, scfg: S.Config, device):
                            grid=(scfg.ny, scfg.nx), reset_every=cfg.reset_every)
 
 
-def build_batch(scfg, batch, fields_, t, nstep, device, dtype, stats_every):
-    """A Channel of `batch` flows from fields (B, ...) or (Nz, Ny, Nx) broadcast, at time t, step nstep."""
+def build_batch(scfg, batch, fields_, t, nstep, device, dtype, stats_every, bins=None):
+    """A Channel of `batch` flows from fields (B, ...) or (Nz, Ny, Nx) broadcast, at time t, step nstep,
+    its statistics with the detection plane's (PlaneStatistics; its bins set before the first step)."""
     flow = S.Channel(scfg, batch=batch, device=device, dtype=dtype)
     flow.load_state(fields_, t, nstep)
     flow.record = True
+    flow.stats = PlaneStatistics(flow, bins)
     flow.stats.start(every=stats_every)
     return flow
 
@@ -619,7 +688,8 @@ def shrink_batch(flow, keep, scfg, stats_every):
     """A Channel holding only the batch slots `keep` of flow, in the same state (same t, nstep)."""
     idx = torch.tensor(keep, device=flow.device)
     fields_ = {k: v.index_select(0, idx).clone() for k, v in flow.state().items()}
-    return build_batch(scfg, len(keep), fields_, flow.t, flow.nstep, flow.device, flow.dtype, stats_every)
+    return build_batch(scfg, len(keep), fields_, flow.t, flow.nstep, flow.device, flow.dtype, stats_every,
+                       flow.stats.bins)
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -628,7 +698,7 @@ def reference(x, T_act, block_min, H):
     m = dict(zip(Accumulators.TS_KEYS, x.mean(0)))
     return dict(dpdx=m["dpdx"], se=block_se(x[:, 0], T_act, block_min)["se"],
                 E=P.expenditure(m["pumping_power"], m["wall_power"], H),
-                E_in=P.expenditure(m["pumping_power"], m["ke_flux"] - m["wall_power"], H))
+                E_in=P.expenditure(m["pumping_power"], m["wall_power"] - m["ke_flux"], H))
 
 
 def case_record(c, j, x, ref, acc, cfg, scfg, g, n_settle, T_act, u_tau_ref):
@@ -645,9 +715,10 @@ def case_record(c, j, x, ref, acc, cfg, scfg, g, n_settle, T_act, u_tau_ref):
     u_tau = math.sqrt(max(m["tau_w"], 0.0))
     E = P.expenditure(m["pumping_power"], m["wall_power"], H)
     # what the wall delivers to the fluid by the solver's discrete KE budget (energy_rates):
-    # pressure work <w_w p_wall> = -W_w plus the KE flux; W_w > 0 is work done BY the fluid
+    # pressure work <w_w p_wall> = -W_w plus the KE flux; W_w > 0 is work done BY the fluid.
+    # E charges the pressure work (policy.expenditure), E_in the KE flux too
     wall_in = m["ke_flux"] - m["wall_power"]
-    E_in = P.expenditure(m["pumping_power"], wall_in, H)
+    E_in = P.expenditure(m["pumping_power"], -wall_in, H)
     r = dict(label=c.label, status="ok", policy=S.project_path(c.path) or None, policy_sha256=c.sha256 or None,
              policy_weights_sha256=c.weights_sha256 or None, t_window=c.n_win * T_act,
              n_samples=c.n_win, dpdx_mean=dp, dpdx_se=bse["se"], dpdx_ref=dp0, dr=dr, dr_se=dr_se,
@@ -938,6 +1009,7 @@ def initial_state(su: Setup, ckpt, init) -> State:
     bins = dict(pdf_bins=cfg.pdf_bins, map_bins=cfg.map_bins, action_bins=cfg.action_bins,
                 pdf_u=cfg.pdf_range_u * u_tau_ref, pdf_w=cfg.pdf_range_w * u_tau_ref,
                 map_u=cfg.map_range_u * u_tau_ref, map_w=cfg.map_range_w * u_tau_ref)
+    flow.stats.bins = bins   # they span multiples of the initial field's u_tau
     acc = Accumulators(len(cases), su.n_total, scfg.nz, scfg.ny, scfg.nx, cfg.snapshots, bins, device, dtype)
     if ckpt is not None:
         acc.load_state_dict(ckpt["acc"])
@@ -1133,12 +1205,15 @@ def write_summary(su: Setup, st: State, results: dict, files: list):
                   "leaves it out; the noctrl row gives the relative s.e. of its own mean dp/dx",
             co_location="u' averaged from x faces to cell centres for PDF, quadrants, policy map and "
                         "correlations; spectra and snapshots use u' as sensed",
-            expenditure="E = P_p + W_w/H with W_w = -<w_w p_wall> (paper Eq. powers, solver wall_power); the KE "
-                        "flux <w_w^3>/2 is reported separately. By the solver's KE budget the wall delivers "
-                        "<w_w p_wall> + <w_w^3>/2 = -W_w + KE flux to the fluid (wall_power_in); net_saving_in "
-                        "charges that instead: E_in = P_p + wall_power_in/H",
-            samples="scalars: per-step values averaged over each actuation interval; detection-plane "
-                    "statistics: one plane per interval, at sensing"))
+            expenditure="W_w = -<w_w p_wall> (the formula of the paper's Eq. powers, solver wall_power). By the "
+                        "solver's KE budget the wall does the work <w_w p_wall> = -W_w on the fluid, and the paper "
+                        "charges the work the actuation does on the fluid: E = P_p - W_w/H, net_saving = "
+                        "(E0 - E)/E0. The KE flux <w_w^3>/2 is reported separately; net_saving_in charges it too: "
+                        "E_in = P_p + wall_power_in/H, wall_power_in = -W_w + KE flux",
+            samples="scalars: per-step values averaged over each actuation interval; profiles and the "
+                    f"detection plane's PDF, quadrants and spectra: every {cfg.stats_every} steps (every phase of "
+                    "the hold); policy map, correlations, actions, snapshots, pdf/quadrant_sensed: one plane per "
+                    "interval, at sensing"))
     S.write_json(os.path.join(out_dir, "summary.json"), summary)
     table = markdown_tables(results, su.cases, cfg)
     S.write_text(os.path.join(out_dir, "tab_dr.md"), table)

@@ -513,9 +513,13 @@ def drag_reduction(dpdx, dpdx0):
 
 
 def expenditure(pumping_power, wall_power, H=1.0):
-    """E = P_p + W_w / H: the pumping power P_p = -<dp/dx U_b> and the wall power W_w =
-    -<w_w p_wall> (the paper's Eq. powers, the solver's wall_power) of a half channel of height H."""
-    return pumping_power + wall_power / H
+    """E = P_p + (the work the actuation does on the fluid) / H, of a half channel of height H: the
+    pumping power P_p = -<dp/dx U_b>, and wall_power the solver's W_w = -<w_w p_wall>, the formula of
+    the paper's Eq. powers. The paper names W_w 'the work the actuation does on the fluid' and
+    charges it (its tab:unreg: net saving under DR where W_w > 0); by the solver's discrete
+    kinetic-energy budget (tests/test_solver.py) that work is +<w_w p_wall> = -W_w. So E charges
+    -W_w: the actuation pays for the power it puts into the flow and is not paid for it."""
+    return pumping_power - wall_power / H
 
 
 def net_saving(E, E0):

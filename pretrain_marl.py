@@ -35,8 +35,8 @@ The algorithm as implemented:
            neighbours on the patch grid.
   reward   r = c (1 - <dp/dx>_interval / dpdx_0) per actuation interval (the interval mean, as the
            reference's solver accumulates it; --reward-at end reads the last step's); --reward
-           net_saving charges the wall power too:
-           r = c (1 - (P_p + W_w / H) / P_p0). dpdx_0 is measured at start-up from an uncontrolled
+           net_saving charges the work the wall does on the fluid too (-W_w, policy.expenditure):
+           r = c (1 - (P_p - W_w / H) / P_p0). dpdx_0 is measured at start-up from an uncontrolled
            run of every environment (--baseline-actuations) unless --dpdx0 is given.
   exploration  uniform random raw actions in [-1, 1] for the first --random-actuations env-
            actuations, then Gaussian noise on the raw actions, its std decaying exponentially from
@@ -146,7 +146,8 @@ class Args:
                                                          "ones keep the share of just-reset flows small]")
     steps_per_actuation: typing.Optional[int] = arg(None, "solver steps per actuation [demo 10, mfu 50 "
                                                           "(the paper's dt+ ~ 5)]")
-    reward: str = arg("drag", "drag: c(1 - dpdx/dpdx0); net_saving: c(1 - (P_p + W_w/H)/P_p0)")
+    reward: str = arg("drag", "drag: c(1 - dpdx/dpdx0); net_saving: c(1 - E/P_p0), E = P_p - W_w/H charging the "
+                              "work the wall does on the fluid (policy.expenditure)")
     reward_at: str = arg("mean", "mean: dp/dx (and W_w) averaged over the interval, as the reference's solver "
                                  "accumulates them for its reward (its main.f90 adds dpdl/n_act_interval every "
                                  "step); end: those of the interval's last step")

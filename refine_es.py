@@ -115,8 +115,9 @@ class Args:
                                         type=num(int, lo=1))
     reset_every: int = S.option(16, "zero the GRU hidden state every K actuations (0: never); the reference "
                                 "implementation uses 16", type=num(int, lo=0))
-    objective: str = S.option("dr", "dr: DR less the four penalties of Eq. (fitness); net_saving: (E0-E)/E0 with "
-                              "the wall power (Appendix A)", choices=("dr", "net_saving"))
+    objective: str = S.option("dr", "dr: DR less the four penalties of Eq. (fitness); net_saving: (E0-E)/E0, E the "
+                              "pumping power plus the work the wall does on the fluid (Appendix A)",
+                              choices=("dr", "net_saving"))
     lambda_t: float = S.option(0.025, "weight of the temporal penalty <(Delta_t a)^2>", type=num(float, lo=0))
     lambda_s: float = S.option(0.05, "weight of the spatial penalty <(Delta_x a)^2 + (Delta_y a)^2>",
                                type=num(float, lo=0))

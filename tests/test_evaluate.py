@@ -109,25 +109,38 @@ def accumulators(ny, nx, **kw):
     return E.Accumulators(2, 1, 4, ny, nx, 0, bins, "cpu", torch.float64)
 
 
+def add_flow_plane(acc, rows, mask, u, w):
+    """One sample of the flow's own plane statistics, as PlaneStatistics takes it and add_interval masks it."""
+    for k, v in E.flow_plane_sums(u, w, acc.bins).items():
+        acc.t[k].index_add_(0, rows, torch.where(mask.view(-1, *[1] * (v.dim() - 1)), v, 0.0))
+
+
 def test_quadrants_and_joint_pdf():
     ny, nx, u_tau = 12, 16, 0.05
     acc = accumulators(ny, nx)
     us, ws = [], []
     for seed in (1, 2):
         u, w = synthetic_plane(1, ny, nx, seed)
-        acc.add_plane(torch.tensor([1]), torch.tensor([True]), u, w, -w)
+        add_flow_plane(acc, torch.tensor([1]), torch.tensor([True]), u, w)
         bad = torch.full_like(u, float("nan"))  # a diverged member, masked out: must not leak
+        add_flow_plane(acc, torch.tensor([0]), torch.tensor([False]), bad, bad)
         acc.add_plane(torch.tensor([0]), torch.tensor([False]), bad, bad, bad)
         us.append((0.5 * (u + torch.roll(u, 1, -1))).numpy().ravel())  # co-located u'
         ws.append(w.numpy().ravel())
+    # the sensing instants: only the second plane, so that the two sets differ
+    acc.add_plane(torch.tensor([1]), torch.tensor([True]), u, w, -w)
     uc, w = np.concatenate(us), np.concatenate(ws)
     data, gattrs, _ = E.plane_results(acc, 1, u_tau, nx, ny, 2.0, 1.0, controlled=True, learnt=False)
     q = data["pdf/quadrant"]
     assert q.sum() == pytest.approx(np.mean(uc * w) / u_tau**2, rel=1e-12)
+    assert gattrs["pdf"]["uw_plus"] == pytest.approx(np.mean(uc * w) / u_tau**2, rel=1e-12)
     for k, sel in enumerate(((uc >= 0) & (w >= 0), (uc < 0) & (w >= 0), (uc < 0) & (w < 0), (uc >= 0) & (w < 0))):
         assert q[k] == pytest.approx(np.sum(uc[sel] * w[sel]) / uc.size / u_tau**2, rel=1e-12)
         assert data["pdf/occupation"][k] == pytest.approx(sel.mean(), rel=1e-12)
     assert q[1] < 0 and q[3] < 0  # u' and w' anti-correlated: Q2 and Q4 carry the stress
+    half = uc.size // 2                               # the sensed quadrants are of the second plane alone
+    assert data["pdf/quadrant_sensed"].sum() == pytest.approx(np.mean(uc[half:] * w[half:]) / u_tau**2, rel=1e-12)
+    assert gattrs["pdf"]["uw_plus_sensed"] == pytest.approx(data["pdf/quadrant_sensed"].sum(), rel=1e-12)
     # the joint PDF is np.histogram2d(u, w) order, in wall units, integrating to 1 over the bins
     ue, we = data["pdf/u_edges"], data["pdf/w_edges"]
     H, _, _ = np.histogram2d(uc, w, bins=[ue * u_tau, we * u_tau])
@@ -136,14 +149,30 @@ def test_quadrants_and_joint_pdf():
     assert (data["pdf/joint"] * du * dw).sum() == pytest.approx(1.0, rel=1e-12)
     outside = 1 - H.sum() / uc.size
     assert outside > 0 and gattrs["pdf"]["outside_fraction"] == pytest.approx(outside, rel=1e-12)
-    assert not acc.t["pdf"][0].any() and not acc.t["mom"][0].any()  # the masked member stayed out
+    assert not acc.t["pdf"][0].any() and not acc.t["mom"][0].any() and not acc.t["quad"][0].any()  # masked out
+
+
+def test_plane_statistics_sample_every_phase_of_the_hold(inputs, tmp_path):
+    """The flow's plane statistics (PDF, quadrants, spectra) are taken with the profiles, at every
+    --stats-every step, so at every phase of the actuation hold; the sensed ones once per actuation.
+    A held controller leaves the two apart."""
+    out = tmp_path / "phase"
+    assert E.main(argv(inputs, out, "--cases", "noctrl,es", "--stats-every", "1")) == 0
+    with h5py.File(out / "stats_es.h5") as f:
+        a = dict(f["pdf"].attrs)
+        q, qs = f["pdf/quadrant"][()], f["pdf/quadrant_sensed"][()]
+        prof_n = f["profiles"].attrs["samples"]
+    n_win = 3                                                        # --window-learnt 3 intervals
+    assert a["planes_sensed"] == n_win and a["planes"] == n_win * STEPS == prof_n
+    assert q.sum() == pytest.approx(a["uw_plus"], rel=1e-12) and qs.sum() == pytest.approx(a["uw_plus_sensed"], rel=1e-12)
+    assert abs(a["uw_plus"] - a["uw_plus_sensed"]) > 1e-3 * abs(a["uw_plus"])    # not the same samples
 
 
 def test_spectra_satisfy_parseval():
     ny, nx, lx, ly = 12, 16, 2.0, 1.0
     acc = accumulators(ny, nx)
     u, w = synthetic_plane(1, ny, nx, 3)
-    acc.add_plane(torch.tensor([0]), torch.tensor([True]), u, w, torch.zeros_like(u))
+    add_flow_plane(acc, torch.tensor([0]), torch.tensor([True]), u, w)
     data, _, _ = E.plane_results(acc, 0, 0.05, nx, ny, lx, ly, controlled=False, learnt=False)
     for comp, f in (("uu", u), ("ww", w)):
         var = float((f**2).mean())
@@ -157,7 +186,7 @@ def test_spectra_satisfy_parseval():
     acc = accumulators(ny, nx)
     u = (torch.cos(2 * np.pi * 3 * x / nx) + 0.5 * torch.cos(np.pi * x)).expand(1, ny, nx)
     w = 0.2 * torch.sin(2 * np.pi * 2 * y / ny)[:, None].expand(1, ny, nx)
-    acc.add_plane(torch.tensor([0]), torch.tensor([True]), u.contiguous(), w.contiguous(), torch.zeros_like(u))
+    add_flow_plane(acc, torch.tensor([0]), torch.tensor([True]), u.contiguous(), w.contiguous())
     data, _, _ = E.plane_results(acc, 0, 0.05, nx, ny, lx, ly, controlled=False, learnt=False)
     ex = np.zeros(nx // 2 + 1)
     ex[3], ex[nx // 2] = 0.5, 0.25
@@ -232,7 +261,8 @@ def test_energy_terms_match_direct_computation(inputs, tmp_path):
     assert a["wall_power"] == pytest.approx(-d["pressure"], rel=1e-8)
     assert a["momentum_residual"] == pytest.approx(abs(d["tau"] + d["dpdx"]) / -d["dpdx"], rel=1e-6)
     assert a["dr"] == pytest.approx(1 - d["dpdx"] / ref["dpdx"], rel=1e-9)
-    e0, e = ref["pumping"] + ref["wall"], d["pumping"] + d["wall"]
+    # E charges the work the wall does on the fluid, the KE budget's pressure work (= -W_w)
+    e0, e = ref["pumping"] + ref["pressure"], d["pumping"] + d["pressure"]
     assert a["net_saving"] == pytest.approx((e0 - e) / e0, rel=1e-9)
     s = summary(out)["cases"]
     assert s["noctrl"]["wall_power"] == 0.0 and set(s) == {"noctrl", "opposition"}
@@ -361,6 +391,7 @@ def test_bad_inputs_give_one_line_errors(inputs, tmp_path):
         "wrong shapes": ["--es", str(tmp_path / "wrong.pt")],
         "corrupt or incomplete field file": ["--init", str(tmp_path / "garbage.h5")],
         "not a multiple of the policy's 4-cell patch": ["--nx", "18"],
+        "shares a factor with --steps-per-actuation": ["--stats-every", "4"],
     }
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     procs = {msg: subprocess.Popen([sys.executable, os.path.join(ROOT, "evaluate.py"),

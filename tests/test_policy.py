@@ -378,7 +378,8 @@ def test_penalties_and_metrics_are_the_formulas_of_both_stages():
     assert torch.equal(policy.penalty(t, *lam, start=-q), -q + lam[0] * t["temporal"] + lam[1] * t["spatial"]
                        + lam[2] * t["mean"] + lam[3] * t["energy"])
     assert policy.drag_reduction(-0.75, -1.0) == 0.25
-    assert policy.net_saving(policy.expenditure(0.7, 0.1, 1.0), 1.0) == (1.0 - (0.7 + 0.1 / 1.0)) / 1.0
+    # W_w = -<w_w p> is minus the work on the fluid, which E charges: W_w = -0.1 costs 0.1
+    assert policy.net_saving(policy.expenditure(0.7, -0.1, 1.0), 1.0) == (1.0 - (0.7 + 0.1 / 1.0)) / 1.0
 
 
 def test_zero_mean_projection_exact_and_differentiable():
