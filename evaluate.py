@@ -345,8 +345,12 @@ class Accumulators:
         sums, n = stats.pop()
         t["prof"].index_add_(0, rows, torch.where(mask[:, None, None], sums, 0.0))
         t["prof_n"].index_add_(0, rows, mask.double() * n)
-        for k, v in stats.pop_plane().items():
-            t[k].index_add_(0, rows, torch.where(mask.view(-1, *[1] * (v.dim() - 1)), v, 0.0))
+        self.add_flow_plane(rows, mask, stats.pop_plane())
+
+    def add_flow_plane(self, rows, mask, sums):
+        """The flow's plane sums of the batch slots (flow_plane_sums, summed over samples) into their cases."""
+        for k, v in sums.items():
+            self.t[k].index_add_(0, rows, torch.where(mask.view(-1, *[1] * (v.dim() - 1)), v, 0.0))
 
     def add_plane(self, rows, mask, u_d, w_d, ww, a=None):
         """One sensing-instant sample per member: u_d, w_d sensed fluctuations (B, Ny, Nx), ww the
@@ -419,6 +423,15 @@ def flow_plane_sums(u_d, w_d, bins):
     pdf = torch.zeros(B * (nb * nb + 1), dtype=u.dtype, device=u.device)
     pdf.index_add_(0, idx.reshape(-1), torch.ones(idx.numel(), dtype=u.dtype, device=u.device))
     return dict(pmom=pmom, quad=quad, quad_n=quad_n, spec=F.real**2 + F.imag**2, pdf=pdf.view(B, -1))
+
+
+def phase_averaged(folder) -> bool:
+    """Whether every stats_<case>.h5 of an evaluation folder averaged its plane statistics over the
+    actuation hold (written since pdf/quadrant_sensed exists); False for a folder without any."""
+    import glob
+    import h5py
+    files = glob.glob(os.path.join(folder, "stats_*.h5"))
+    return bool(files) and all("pdf/quadrant_sensed" in h5py.File(f, "r") for f in files)
 
 
 class PlaneStatistics(S.Statistics):

@@ -72,8 +72,7 @@ part_done() {   # finished on this machine (its files came back with that call),
   [ -f "$s" ] || return 1
   # a part whose plane statistics were taken at the sensing instants only (before evaluate.py averaged
   # them over the actuation hold: no pdf/quadrant_sensed) runs again
-  python -c "import glob, os, sys, h5py; f = glob.glob(os.path.join(os.path.dirname(sys.argv[1]), 'stats_*.h5'))
-sys.exit(0 if f and all('pdf/quadrant_sensed' in h5py.File(x, 'r') for x in f) else 1)" "$s" \
+  python -c "import os, sys, evaluate as E; sys.exit(0 if E.phase_averaged(os.path.dirname(sys.argv[1])) else 1)" "$s" \
     || { echo "evaluation part $1 predates the phase-averaged plane statistics: it runs again"; return 1; }
   [ "$1" = es ] || return 0
   ran=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['cases']['es'].get('policy_weights_sha256') or '')" "$s")

@@ -45,12 +45,8 @@ done
 for part in es gru; do [ -f "$PARTS/$part/summary.json" ] || exit 0; done
 # both parts must average their plane statistics over the actuation hold (pdf/quadrant_sensed), or neither:
 # a part re-run since evaluate.py did so waits for the other before they are merged
-python - "$PARTS" <<'PY' || { echo "merge waits: one part predates the phase-averaged plane statistics and runs again"; exit 0; }
-import glob, sys, h5py
-new = [all("pdf/quadrant_sensed" in h5py.File(f, "r") for f in glob.glob(f"{sys.argv[1]}/{p}/stats_*.h5"))
-       for p in ("es", "gru")]
-sys.exit(0 if len(set(new)) == 1 else 1)
-PY
+python -c "import sys, evaluate as E; sys.exit(E.phase_averaged(sys.argv[1]) != E.phase_averaged(sys.argv[2]))" \
+  "$PARTS/es" "$PARTS/gru" || { echo "merge waits: one part predates the phase-averaged plane statistics and runs again"; exit 0; }
 # parts from two machines may start from fields made again (statistically the same): merged, and said so
 python benchmarks/merge_eval.py "$PARTS/es" "$PARTS/gru" --out "$RUNDIR" --allow-other-fields > "$EV/merge.log" 2>&1 \
   || { echo "merge_eval.py failed: $EV/merge.log" >&2; exit 1; }

@@ -111,8 +111,7 @@ def accumulators(ny, nx, **kw):
 
 def add_flow_plane(acc, rows, mask, u, w):
     """One sample of the flow's own plane statistics, as PlaneStatistics takes it and add_interval masks it."""
-    for k, v in E.flow_plane_sums(u, w, acc.bins).items():
-        acc.t[k].index_add_(0, rows, torch.where(mask.view(-1, *[1] * (v.dim() - 1)), v, 0.0))
+    acc.add_flow_plane(rows, mask, E.flow_plane_sums(u, w, acc.bins))
 
 
 def test_quadrants_and_joint_pdf():
@@ -166,6 +165,7 @@ def test_plane_statistics_sample_every_phase_of_the_hold(inputs, tmp_path):
     assert a["planes_sensed"] == n_win and a["planes"] == n_win * STEPS == prof_n
     assert q.sum() == pytest.approx(a["uw_plus"], rel=1e-12) and qs.sum() == pytest.approx(a["uw_plus_sensed"], rel=1e-12)
     assert abs(a["uw_plus"] - a["uw_plus_sensed"]) > 1e-3 * abs(a["uw_plus"])    # not the same samples
+    assert E.phase_averaged(out) and not E.phase_averaged(tmp_path / "none")  # what the device scripts ask
 
 
 def test_spectra_satisfy_parseval():
