@@ -9,9 +9,14 @@ its uncontrolled reference; starts from different bank members give a spread to 
     done
     python benchmarks/pool_members.py runs/eval_m*/summary.json --out results/.../pooled.json
 
+A start is the --init file's checksum (init_sha256) with its member: two paper-domain fields made
+from the same bank member are two starts.
+
+    python benchmarks/pool_members.py results/paper/eval/field_*/summary.json results/paper/eval/summary.json
+
 Per case: the mean over starts of the per-start DR with its standard error (spread / sqrt(n)), the
 DR of the pooled means, 1 - mean(dp/dx of the case) / mean(dp/dx uncontrolled), the same starts in
-both, and the DR minus opposition's (--against) start by start: both read against the same
+both, with the standard error the runs' own block errors give it (what to read with two or three starts), and the DR minus opposition's (--against) start by start: both read against the same
 uncontrolled flow, so that flow's own fluctuation cancels from the difference (to first order).
 Written as JSON (--out) and printed as a markdown table.
 
@@ -29,6 +34,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import policy as P  # noqa: E402
 import solver as S  # noqa: E402
 
 
@@ -58,6 +64,16 @@ def mean_se(x):
     return m, (math.sqrt(sum((a - m) ** 2 for a in x) / (n - 1) / n) if n > 1 else float("nan"))
 
 
+def net_saving(case, ref):
+    """The net saving of one case against its start's uncontrolled flow, from its P_p and W_w by
+    policy.expenditure (H = 1 in code units), so that summaries written before the wall's work was charged
+    read as the later ones; the file's own number where P_p or W_w was not recorded."""
+    if case.get("pumping_power") is None or case.get("wall_power") is None or ref.get("pumping_power") is None:
+        return case["net_saving"]
+    return P.net_saving(P.expenditure(case["pumping_power"], case["wall_power"]),
+                        P.expenditure(ref["pumping_power"], ref.get("wall_power") or 0.0))
+
+
 def pool(summaries, against="opposition"):
     """summaries: evaluate.py summary dicts. Returns (per-start rows, per-case pooled dict); each case's DR
     minus the --against case's, paired by start, with its standard error, where that case ran."""
@@ -68,18 +84,32 @@ def pool(summaries, against="opposition"):
             raise ValueError(f"{s.get('run')}: no uncontrolled case to read the DR against")
         names = [k for k, v in c.items() if v.get("status") == "ok"]
         cases = names if cases is None else [k for k in cases if k in names]
-        rows.append(dict(run=s.get("run"), member=s["config"].get("init_member"), t_window=c["noctrl"]["t_window"],
+        rows.append(dict(run=s.get("run"), member=s["config"].get("init_member"), init_sha256=s.get("init_sha256", ""),
+                         t_window=c["noctrl"]["t_window"],
                          **{k: dict(dr=c[k]["dr"], dr_se=c[k]["dr_se"], dpdx=c[k]["dpdx_mean"],
-                                    net_saving=c[k]["net_saving"]) for k in names}))
-    members = [r["member"] for r in rows]
-    if len(set(members)) != len(members):
-        raise ValueError(f"the same start twice among the summaries (members {members})")
+                                    dpdx_se=c[k].get("dpdx_se"), net_saving=net_saving(c[k], c["noctrl"])) for k in names}))
+    starts = [(r["init_sha256"], r["member"]) for r in rows]
+    if len(set(starts)) != len(starts):
+        raise ValueError(f"the same start twice among the summaries (members {[r['member'] for r in rows]} "
+                         "of the same --init file)")
     n, out = len(rows), {}
     ref = sum(r["noctrl"]["dpdx"] for r in rows) / n
+
+    def rel_se(k, mean):   # relative block s.e. of the mean over starts of case k's dp/dx (None if not recorded)
+        se = [r[k]["dpdx_se"] for r in rows]
+        return None if None in se else math.sqrt(sum(x * x for x in se)) / n / abs(mean)
+    ref_rel = rel_se("noctrl", ref)
     for k in cases:
         dr = [r[k]["dr"] for r in rows]
         mean, se = mean_se(dr)
-        out[k] = dict(dr_mean=mean, dr_se_over_starts=se, dr_of_pooled_means=1 - sum(r[k]["dpdx"] for r in rows) / n / ref,
+        pm = sum(r[k]["dpdx"] for r in rows) / n
+        rel = rel_se(k, pm)
+        # case and reference are independent runs: their relative errors add in quadrature (the reference's
+        # alone for noctrl itself, as evaluate.py gives it)
+        pse = None if rel is None or ref_rel is None else (
+            ref_rel if k == "noctrl" else pm / ref * math.sqrt(rel ** 2 + ref_rel ** 2))
+        out[k] = dict(dr_mean=mean, dr_se_over_starts=se, dr_of_pooled_means=1 - pm / ref,
+                      dr_of_pooled_means_se=pse,
                       net_saving_mean=sum(r[k]["net_saving"] for r in rows) / n, dr_per_start=dr, n=n)
     if against in out:   # paired by start: the same uncontrolled trajectory under both cases
         for k in out:
@@ -113,13 +143,15 @@ def main():
     except (OSError, ValueError, KeyError, json.JSONDecodeError) as e:
         sys.exit(f"pool_members.py: error: {e}")
     vs = f"dr_minus_{a.against}"
-    print(f"| case | DR, mean over {len(rows)} starts ± s.e. | DR of the pooled dp/dx | net saving | "
+    print(f"| case | DR, mean over {len(rows)} starts ± s.e. | DR of the pooled dp/dx ± block s.e. | net saving | "
           f"minus {a.against}, paired | per start |")
     print("|---|---|---|---|---|---|")
     for k, v in pooled.items():
         diff = f"{100 * v[vs]:+.1f} ± {100 * v[vs + '_se']:.1f}" if vs in v else "–"
         print(f"| {k} | {100 * v['dr_mean']:.1f} % ± {100 * v['dr_se_over_starts']:.1f} % | "
-              f"{100 * v['dr_of_pooled_means']:.1f} % | {100 * v['net_saving_mean']:.1f} % | {diff} | "
+              f"{100 * v['dr_of_pooled_means']:.1f} %"
+              + (f" ± {100 * v['dr_of_pooled_means_se']:.1f} %" if v["dr_of_pooled_means_se"] is not None else "")
+              + f" | {100 * v['net_saving_mean']:.1f} % | {diff} | "
               + ", ".join(f"{100 * x:.1f}" for x in v["dr_per_start"]) + " |")
     if a.out:
         doc = dict(what="DR pooled over independent starts (benchmarks/pool_members.py)",

@@ -510,6 +510,21 @@ def test_pool_members_reads_each_start_against_its_own_reference(tmp_path):
     assert g["dr_se_over_starts"] == pytest.approx(abs(0.25 - 1 / 6) / 2)   # s.d. (ddof 1) / sqrt(2)
     assert g["dr_of_pooled_means"] == pytest.approx(1 - 0.003 / 0.0038)
     assert pooled["noctrl"]["dr_mean"] == 0 and [r["member"] for r in rows] == [0, 1]
+    # member 0 of two --init files (two fields made from one bank member) is two starts; the pooled DR's
+    # block s.e. adds the relative errors of the case and the reference means in quadrature; the net
+    # saving is read from P_p and W_w, charging the work the wall does on the fluid (-W_w)
+    a, b = summary(0, -0.004, -0.003), summary(0, -0.0036, -0.003)
+    for s_, sha in ((a, "f1"), (b, "f2")):
+        s_["init_sha256"] = sha
+        for c_ in s_["cases"].values():
+            c_.update(dpdx_se=4e-5, pumping_power=-c_["dpdx_mean"], wall_power=0.0)
+    a["cases"]["gru_marl"]["wall_power"] = -3e-5
+    _, pooled2 = pool_members.pool([a, b])
+    g2 = pooled2["gru_marl"]
+    rel = lambda m: math.sqrt(2) * 4e-5 / 2 / m  # noqa: E731
+    assert g2["dr_of_pooled_means_se"] == pytest.approx(0.003 / 0.0038 * math.hypot(rel(0.003), rel(0.0038)))
+    assert pooled2["noctrl"]["dr_of_pooled_means_se"] == pytest.approx(rel(0.0038))
+    assert g2["net_saving_mean"] == pytest.approx(((0.004 - 0.00303) / 0.004 + 1 / 6) / 2)
     paths = []
     for i, s in enumerate((summary(0, -0.004, -0.003), summary(0, -0.0036, -0.003))):
         paths.append(tmp_path / f"s{i}.json")
