@@ -4,7 +4,9 @@
 # two parts, each a run of its own that fits one call even on a fresh machine (field ~190 s + part, estimated
 # EVAL_EST=300 s: es = noctrl, opposition, es; gru = noctrl, gru_marl; benchmarks/merge_eval.py joins them),
 # then (UNREG=0 skips it) Appendix A's search on the bare net saving (RUN=es_unreg, kept in
-# results/paper/es_unreg), each call ending by DEADLINE:
+# results/paper/es_unreg) and, once its 8 generations are done, tab:unreg's evaluation of both searches'
+# deployed candidates over the same 100 t.u. from one field (EVAL_UNREG_EST=150 s; kept in
+# results/paper/eval/unreg), each call ending by DEADLINE:
 #   DEADLINE=$(( $(date +%s) + 585 )) bash benchmarks/device_paper_finish.sh      # repeat until "done"
 #   bash benchmarks/keep_paper_finish.sh FOLDER    # after each call: what came back, into results/paper/
 #   EVAL_FIRST=1 DEADLINE=...   # the policy deployed so far evaluated first, then the generations left; part es
@@ -12,8 +14,8 @@
 # A stage starts only when its estimate fits the time left: a generation GEN_EST (240 s), a part EVAL_EST
 # (300 s), each + FIELD_EST (200 s) while the machine has no field yet.
 # What comes back ($OUT, 8 files at most): es.tgz (the refinement's files, when it ran in this call),
-# eval_es.tgz / eval_gru.tgz (a part's summary.json, tab_dr.md, stats_<case>.h5 and log), es_unreg.tgz and
-# compile_cache.bin.gz (carry it to the next machine: carry=["runs/compile_cache.bin.gz"]).
+# eval_es.tgz / eval_gru.tgz / eval_unreg.tgz (a part's summary.json, tab_dr.md, stats_<case>.h5 and log),
+# es_unreg.tgz and compile_cache.bin.gz (carry it to the next machine: carry=["runs/compile_cache.bin.gz"]).
 # The refinement resumes on a fresh machine from results/paper/es/; a part's checkpoint (whole flows) does not
 # come back, so a part cut by DEADLINE continues only on the same warm machine (a fresh one starts it again).
 # A CPU check: PRESET=demo FIELD_ARGS="--preset demo --bank data/demo_field.h5 --tile 1 1 --time 1 --device cpu"
@@ -40,14 +42,41 @@ unreg() {   # Appendix A: the same search on the bare net saving, in the time le
   [ "${UNREG:-1}" = 1 ] || exit 0
   local left=$(( DEADLINE - $(date +%s) )) rc
   local st=runs/es_unreg/es_state.pt; [ -f "$st" ] || st=results/paper/es_unreg/es_state.pt
-  [ "$(gens_done "$st")" -lt "$MAX_GENS" ] || { echo "done: the Appendix A search is complete"; exit 0; }
-  [ ! -f "$OUT/es.tgz" ] || { echo "Appendix A search: in the next call (a call returns 8 files)"; exit 0; }
-  [ "$left" -ge "${UNREG_MIN:-240}" ] || { echo "Appendix A search: $left s left, it goes on in the next call"; exit 0; }
-  rm -rf runs/unreg_out && mkdir -p runs/unreg_out
-  RUN=es_unreg KEEP=results/paper/es_unreg GENS=$MAX_GENS MAX_GENS=$MAX_GENS OUT=runs/unreg_out \
-    EXTRA="--objective net_saving ${ES_EXTRA:-}" bash benchmarks/device_es_paper.sh; rc=$?
-  rm -f runs/unreg_out/paper_field.tgz; tar czf "$OUT/es_unreg.tgz" -C runs/unreg_out .
-  exit $rc
+  if [ "$(gens_done "$st")" -lt "$MAX_GENS" ]; then
+    [ ! -f "$OUT/es.tgz" ] || { echo "Appendix A search: in the next call (a call returns 8 files)"; exit 0; }
+    [ "$left" -ge "${UNREG_MIN:-240}" ] || { echo "Appendix A search: $left s left, it goes on in the next call"; exit 0; }
+    rm -rf runs/unreg_out && mkdir -p runs/unreg_out
+    RUN=es_unreg KEEP=results/paper/es_unreg GENS=$MAX_GENS MAX_GENS=$MAX_GENS OUT=runs/unreg_out \
+      EXTRA="--objective net_saving ${ES_EXTRA:-}" bash benchmarks/device_es_paper.sh; rc=$?
+    rm -f runs/unreg_out/paper_field.tgz; tar czf "$OUT/es_unreg.tgz" -C runs/unreg_out .
+    [ $rc -eq 0 ] || exit $rc
+    [ "$(gens_done runs/es_unreg/es_state.pt)" -ge "$MAX_GENS" ] || exit 0
+  fi
+  unreg_eval
+}
+unreg_eval() {   # tab:unreg: both searches' selected candidates over the same 100 t.u. from one field
+  local PU=runs/es_unreg/policy_deployed.pt; [ -f "$PU" ] || PU=results/paper/es_unreg/policy_deployed.pt
+  local PR=runs/$RUN/policy_deployed.pt; [ -f "$PR" ] || PR=$KEEP/policy_deployed.pt
+  local K=${UNKEEP:-results/paper/eval/unreg} wu need LEFT F
+  wu=$(python -c "import sys, policy as P; print(P.weights_sha256(P.load_policy(sys.argv[1])[0]))" "$PU")
+  local s=runs/eval_unreg/summary.json
+  { [ -f "$s" ] && [ ! -f runs/eval_unreg/checkpoint.pt ]; } || s=$K/summary.json
+  if [ -f "$s" ] && [ "$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['cases']['es_unreg'].get('policy_weights_sha256') or '')" "$s")" = "$wu" ]; then
+    echo "done: the Appendix A search and its 100 t.u. evaluation are complete"; exit 0
+  fi
+  need=${EVAL_UNREG_EST:-150}; [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
+  [ -f runs/eval_unreg/checkpoint.pt ] && need=60   # resumes on this machine
+  LEFT=$(( DEADLINE - $(date +%s) ))
+  [ "$LEFT" -ge "$need" ] || { echo "tab:unreg evaluation needs ~$need s, $LEFT s left: the next call runs it"; exit 0; }
+  F=""; [ -f runs/eval_unreg/checkpoint.pt ] || F=--overwrite
+  echo "tab:unreg evaluation (noctrl, es, es_unreg over 100 t.u.; $LEFT s left)"
+  rm -rf runs/part_out/unreg && mkdir -p runs/part_out/unreg
+  ES_POLICY=$PR CASES=noctrl,es,es_unreg RUN=eval_unreg R=runs/part_out/unreg OUT=$OUT DEADLINE=$DEADLINE \
+    EXTRA="$F --policy es_unreg=$PU --window-learnt 100 ${EVAL_EXTRA:-}" bash benchmarks/device_eval_full.sh
+  tar czf "$OUT/eval_unreg.tgz" -C runs/part_out/unreg .
+  grep -q "^wrote" runs/part_out/unreg/eval_full.log 2>/dev/null \
+    && echo "done: the Appendix A search and its 100 t.u. evaluation are complete"
+  exit 0
 }
 STATE=runs/$RUN/es_state.pt; [ -f "$STATE" ] || STATE=$KEEP/es_state.pt
 DONE=$(gens_done "$STATE")

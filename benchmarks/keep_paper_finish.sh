@@ -4,6 +4,8 @@
 # compile_cache.bin.gz -> runs/ (not committed; the next call carries it);
 # es.tgz -> KEEP, results/paper/es/ by default (benchmarks/keep_es_chunk.sh: the state a fresh machine resumes from);
 # es_unreg.tgz -> KEEP_UNREG, results/paper/es_unreg/ by default (Appendix A's search);
+# eval_unreg.tgz -> results/paper/eval/unreg/ (summary, stats, log) and its tab_unreg.{md,csv,tex} (analyze.py on
+#   runs/eval_unreg_an: the regularised candidate beside unreg/, the unregularised one, with both searches' logs);
 # eval_es.tgz / eval_gru.tgz -> the part's log appended to PARTS/<part>/eval.log (PARTS: results/paper/eval/parts);
 #   once the part is complete, its summary.json, tab_dr.md and stats_<case>.h5 (~3 MB each, analyze.py's input)
 #   into PARTS/<part>/ (part es also gets window_vs_whole.json, benchmarks/window_dr.py). Once both parts are
@@ -21,6 +23,28 @@ fi
 if [ -f "$SRC/es_unreg.tgz" ]; then   # Appendix A's search
   T=$(mktemp -d); tar xzf "$SRC/es_unreg.tgz" -C "$T" && KEEP=${KEEP_UNREG:-results/paper/es_unreg} \
     bash benchmarks/keep_es_chunk.sh "$T"; rm -rf "$T"
+fi
+if [ -f "$SRC/eval_unreg.tgz" ]; then   # tab:unreg: both searches' deployed candidates over 100 t.u., one field
+  T=$(mktemp -d); tar xzf "$SRC/eval_unreg.tgz" -C "$T"; U=$EV/unreg; mkdir -p "$U"
+  [ -f "$T/eval_full.log" ] && tr '\r' '\n' < "$T/eval_full.log" | grep -v -E "it/s|s/it|act/s" | grep -v '^\s*$' >> "$U/eval.log"
+  if [ -f "$T/summary.json" ]; then
+    install -m 644 "$T/summary.json" "$T/tab_dr.md" "$T"/stats_*.h5 "$U/"
+    [ -f "$T/paper_field.json" ] && install -m 644 "$T/paper_field.json" "$U/"
+    # analyze.py's tab_unreg: the regularised run (stats_es.h5 + its search's log) beside unreg/ (the
+    # unregularised candidate's stats + its search's log)
+    A=${UNREG_RUNDIR:-runs/eval_unreg_an}; rm -rf "$A" && mkdir -p "$A/unreg"
+    cp "$U/stats_noctrl.h5" "$U/stats_es.h5" "$A/" && cp "$U/stats_es_unreg.h5" "$A/unreg/"
+    for f in es_log.jsonl es_summary.json; do
+      [ -f "$KEEP/$f" ] && cp "$KEEP/$f" "$A/"
+      [ -f "${KEEP_UNREG:-results/paper/es_unreg}/$f" ] && cp "${KEEP_UNREG:-results/paper/es_unreg}/$f" "$A/unreg/"
+    done
+    python analyze.py "$A" --cases noctrl,es --formats png > "$U/analyze.log" 2>&1 \
+      && cp "$A"/tables/tab_unreg.* "$U/" && echo "kept: tab:unreg in $U" \
+      || echo "analyze.py on $A failed: $U/analyze.log" >&2
+  else
+    echo "tab:unreg evaluation not complete yet: log appended to $U/eval.log"
+  fi
+  rm -rf "$T"
 fi
 if [ -f "$SRC/compile_cache.bin.gz" ] && gzip -t "$SRC/compile_cache.bin.gz"; then   # not committed: carried
   mkdir -p runs && install -m 644 "$SRC/compile_cache.bin.gz" runs/compile_cache.bin.gz && echo "compile cache: runs/compile_cache.bin.gz"
