@@ -1162,7 +1162,9 @@ PAPER = {
                          opposition=(0.028, -0.153, 0.020, -0.218, -0.322),
                          gru_marl=(0.027, -0.202, 0.027, -0.222, -0.371),
                          es=(0.026, -0.101, 0.021, -0.175, -0.229)),
-    "energy": dict(quantities=("wall_power", "pumping_power"), es=(6.9e-6, 3.0e-3)),
+    # the paper's W_w = 6.9e-6 is the work its actuation delivers to the fluid (it charges it); by the
+    # solver's energy budget that work is -W_w here (policy.expenditure), so the two are compared as such
+    "energy": dict(quantities=("wall_work_on_fluid", "pumping_power"), es=(6.9e-6, 3.0e-3)),
     "escurve": dict(mean_dr_gen1=0.032, mean_dr_gen6=0.217, mean_penalty_gen1=0.116, mean_penalty_last=0.076),
 }
 
@@ -1178,7 +1180,7 @@ def tab_vs_paper(cases, es, cfg, w: Writer):
     with the difference; DR with our block standard error. Rows whose inputs are absent are left out."""
     rows = []
     fmt = {"dr": (c_pct, 1), "u_tau": (c_num, ".4f"), "re_tau_eff": (c_num, ".1f"),
-           "wall_power": (c_sci, 1), "pumping_power": (c_sci, 2)}
+           "wall_work_on_fluid": (c_sci, 1), "pumping_power": (c_sci, 2)}
 
     def row(table, case, q, paper, ours, se=float("nan"), kind=None):
         f, arg = fmt.get(kind or q, (c_num, "+.3f" if table == "tab:quadrant" else ".3f"))
@@ -1193,7 +1195,7 @@ def tab_vs_paper(cases, es, cfg, w: Writer):
             "tab:decomp": lambda c: decomp_values(c, c.u_tau) if _profile_ok(c) else None,
             "tab:quadrant": lambda c: (lambda q: (*q, float(q.sum())))(np.asarray(c.data["pdf/quadrant"], float))
             if c.has("pdf/quadrant") else None,
-            "energy": lambda c: (float(c.a("wall_power")), float(c.a("pumping_power")))}
+            "energy": lambda c: (-float(c.a("wall_power")), float(c.a("pumping_power")))}
     for c in cases.values():
         for table, get in ours.items():
             ref = PAPER[table].get(c.name)
@@ -1218,7 +1220,8 @@ def tab_vs_paper(cases, es, cfg, w: Writer):
         return "no case or ES run the paper reports"
     Table("vs_paper", "tab:vs-paper",
           "Every number of the paper's tables beside ours: tab:dr, tab:decomp, tab:quadrant, the ES "
-          "controller's wall and pumping power, and the population means of the ES curve; DR with its block "
+          "controller's pumping power and the work its wall does on the fluid (the paper's W_w; -W_w here, "
+          "by the solver's energy budget), and the population means of the ES curve; DR with its block "
           "standard error. The paper's values are for the 256 x 256 x 100 evaluation domain.",
           ["table", "case", "quantity", "paper", "ours", "ours s.e.", "ours - paper"],
           ["table", "case", "quantity", "paper", "ours", "s.e.", "ours $-$ paper"],

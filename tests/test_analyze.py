@@ -274,6 +274,12 @@ def test_vs_paper_sets_every_paper_number_beside_ours(full):
                 assert float(r["difference"]) == pytest.approx(float(r["ours"]) - p, abs=1e-3)
     assert float(got[("tab:dr", "es", "dr")]["ours_se"]) > 0
     assert ("escurve", "es_population", "mean DR, generation 1") in got
+    # the paper's W_w is the work its wall delivers to the fluid: compared with -W_w here
+    e = got[("energy", "es", "wall_work_on_fluid")]
+    assert float(e["paper"]) == pytest.approx(6.9e-6)
+    ext = {r["case"]: r for r in read_csv(folder / "tables" / "tab_dr_extended.csv")}
+    assert float(ext["es"]["wall_power"]) != 0
+    assert float(e["ours"]) == pytest.approx(-float(ext["es"]["wall_power"]), rel=1e-9)
 
 
 def test_missing_case_and_unknown_case(tmp_path):
