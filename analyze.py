@@ -1316,6 +1316,9 @@ def tab_unreg(cases, es, cfg, w: Writer):
         [cell("DR", r"$\mathrm{DR}$")] + [c_pct(float(c.a("dr"))) for c, _ in runs],
         [cell("(E0 - E)/E0", r"$(\mathcal{E}_0-\mathcal{E})/\mathcal{E}_0$")] + [c_pct(float(c.a("net_saving"))) for c, _ in runs],
         [cell("W_w", r"$\mathcal{W}_w$")] + [c_sci(float(c.a("wall_power")), 1) for c, _ in runs],
+        # what the paper's tab:unreg reports as W_w: the work the wall delivers to the fluid
+        [cell("work on the fluid (-W_w)", r"work on the fluid ($-\mathcal{W}_w$)")]
+        + [c_sci(-float(c.a("wall_power")), 1) for c, _ in runs],
         [cell("P_p", r"$\mathcal{P}_p$")] + [c_sci(float(c.a("pumping_power")), 2) for c, _ in runs],
         [cell("momentum residual")] + [c_pct(float(c.a("momentum_residual"))) for c, _ in runs],
     ]

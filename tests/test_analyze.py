@@ -282,6 +282,22 @@ def test_vs_paper_sets_every_paper_number_beside_ours(full):
     assert float(e["ours"]) == pytest.approx(-float(ext["es"]["wall_power"]), rel=1e-9)
 
 
+def test_tab_unreg_sets_both_searches_side_by_side(full):
+    """tab_unreg.csv: each search's selected candidate with its own DR, net saving, W_w and the work its
+    wall does on the fluid (-W_w: what the paper's tab:unreg reports as W_w)."""
+    folder, _ = full
+    rows = {r["quantity"]: r for r in read_csv(folder / "tables" / "tab_unreg.csv")}
+    with h5py.File(folder / "stats_es.h5", "r") as f:
+        reg = dict(f.attrs)
+    with h5py.File(folder / "unreg" / "stats_es.h5", "r") as f:
+        unr = dict(f.attrs)
+    for col, a in (("regularised", reg), ("unregularised", unr)):
+        assert float(rows["DR"][col]) == pytest.approx(float(a["dr"]))
+        assert float(rows["(E0 - E)/E0"][col]) == pytest.approx(float(a["net_saving"]))
+        assert float(rows["W_w"][col]) == pytest.approx(float(a["wall_power"]))
+        assert float(rows["work on the fluid (-W_w)"][col]) == pytest.approx(-float(a["wall_power"]))
+
+
 def test_missing_case_and_unknown_case(tmp_path):
     folder = synth.build(str(tmp_path / "run"), cases=("noctrl", "gru_marl", "es"), unreg=False)
     with h5py.File(Path(folder) / "stats_es.h5", "r") as src, h5py.File(Path(folder) / "stats_mine.h5", "w") as dst:
