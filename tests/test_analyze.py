@@ -2,7 +2,6 @@
 itself run as a subprocess on small synthetic results folders (tests/synthetic_results.py)."""
 import csv
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -18,6 +17,7 @@ sys.path.insert(0, str(HERE))
 
 import analyze as an  # noqa: E402
 import synthetic_results as synth  # noqa: E402
+import warm_runs  # noqa: E402
 
 RE_B = 2870.0
 NU = 1.0 / RE_B
@@ -197,10 +197,11 @@ def test_help_lists_every_flag(capsys):
 
 
 # ----------------------------------------------------------------------------- the script
-def run(*args):
+def run(*args, cold=False):
+    """analyze.py in a warm child (tests/warm_runs.py); cold=True: in a new interpreter."""
     env = dict(os.environ, MPLBACKEND="Agg", OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, str(ROOT / "analyze.py"), *map(str, args)],
-                          capture_output=True, text=True, env=env, timeout=300)
+    return warm_runs.run([sys.executable, str(ROOT / "analyze.py"), *map(str, args)], env=env, timeout=300,
+                         cold=cold)
 
 
 def read_csv(path):
@@ -343,7 +344,7 @@ def test_truncated_file_beside_good_ones(tmp_path):
 
 
 def test_missing_folder_is_an_error(tmp_path):
-    r = run(tmp_path / "nope")
+    r = run(tmp_path / "nope", cold=True)    # what a user sees, import-time output included
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert r.stderr.strip().startswith("error:") and len(r.stderr.strip().splitlines()) == 1
 

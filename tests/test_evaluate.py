@@ -5,7 +5,6 @@ import dataclasses
 import json
 import math
 import os
-import subprocess
 import sys
 
 import h5py
@@ -18,6 +17,7 @@ import analyze as an
 import evaluate as E
 import policy as P
 import solver as S
+import warm_runs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GRID = dict(lx=2.67, ly=0.8, nx=16, ny=16, nz=16, gr=1.5, re_b=2870.0, det_index=5)
@@ -394,9 +394,8 @@ def test_bad_inputs_give_one_line_errors(inputs, tmp_path):
         "shares a factor with --steps-per-actuation": ["--stats-every", "4"],
     }
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    procs = {msg: subprocess.Popen([sys.executable, os.path.join(ROOT, "evaluate.py"),
-                                    *argv(inputs, tmp_path / "bad"), *extra],
-                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    procs = {msg: warm_runs.start([sys.executable, os.path.join(ROOT, "evaluate.py"),
+                                   *argv(inputs, tmp_path / "bad"), *extra], env=env)
              for msg, extra in cases.items()}
     for msg, p in procs.items():
         _, err = p.communicate(timeout=120)
@@ -469,8 +468,7 @@ def test_resume_reads_a_checkpoint_made_before_the_flags_were_renamed(inputs, tm
 
 
 def test_help_documents_every_flag():
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--help"],
-                       capture_output=True, text=True)
+    r = warm_runs.run([sys.executable, os.path.join(ROOT, "evaluate.py"), "--help"])
     assert r.returncode == 0
     for f in dataclasses.fields(E.Config):
         assert "--" + f.name.replace("_", "-") in r.stdout, f.name
@@ -529,15 +527,14 @@ def test_pool_members_reads_each_start_against_its_own_reference(tmp_path):
     for i, s in enumerate((summary(0, -0.004, -0.003), summary(0, -0.0036, -0.003))):
         paths.append(tmp_path / f"s{i}.json")
         paths[-1].write_text(json.dumps(s))
-    p = subprocess.run([sys.executable, str(root / "benchmarks" / "pool_members.py"), *map(str, paths)],
-                       capture_output=True, text=True)
+    p = warm_runs.run([sys.executable, str(root / "benchmarks" / "pool_members.py"), *map(str, paths)])
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "the same start twice" in p.stderr
     out = tmp_path / "pooled.json"
     bad = summary(1, -0.0036, -0.003)
     bad["cases"]["noctrl"]["status"] = "diverged"
     paths[1].write_text(json.dumps(bad))
-    p = subprocess.run([sys.executable, str(root / "benchmarks" / "pool_members.py"), *map(str, paths), "--out", str(out)],
-                       capture_output=True, text=True)
+    p = warm_runs.run([sys.executable, str(root / "benchmarks" / "pool_members.py"), *map(str, paths), "--out",
+                       str(out)])
     assert p.returncode != 0 and "no uncontrolled case" in p.stderr and not out.exists()
     # a case borrowed from another run of the same start, only if its uncontrolled flow is the same one
     donor = summary(0, -0.004, -0.0032)
@@ -564,14 +561,14 @@ def test_pool_tables_means_each_number_over_the_starts(tmp_path):
         dirs.append(d)
     out = tmp_path / "pooled.json"
     cmd = [sys.executable, str(root / "benchmarks" / "pool_tables.py"), *map(str, dirs), "--tables", "tab_quadrant"]
-    p = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True)
+    p = warm_runs.run(cmd + ["--out", str(out)])
     assert p.returncode == 0, p.stderr
     t = json.loads(out.read_text())["tables"]["tab_quadrant"]
     assert t["noctrl"]["q2"]["mean"] == pytest.approx(-0.30) and t["noctrl"]["q2"]["se"] == pytest.approx(0.02 / 3 ** 0.5)
     assert t["gru_marl"]["q1"]["se"] == pytest.approx(0, abs=1e-12) and "| gru_marl | +0.030 ± 0.000" in p.stdout
     (dirs[2] / "tab_quadrant.csv").write_text("case,q1,q2\nnoctrl,0.05,-0.3\n")
     out.unlink()
-    p = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True)
+    p = warm_runs.run(cmd + ["--out", str(out)])
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "cases" in p.stderr and not out.exists()
 
 
@@ -635,14 +632,14 @@ def test_window_dr_compares_the_first_window_with_the_whole(tmp_path):
         dirs.append(str(d))
     out = tmp_path / "w.json"
     cmd = [sys.executable, str(root / "benchmarks" / "window_dr.py"), *dirs, "--window", "10"]
-    p = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True)
+    p = warm_runs.run(cmd + ["--out", str(out)])
     assert p.returncode == 0, p.stderr
     r = json.loads(out.read_text())
     assert r["starts"][0]["dr_window"] == pytest.approx(0.125)
     n_early = int((t <= t[0] + 10 + 1e-9).sum())
     assert r["starts"][0]["dr_whole"] == pytest.approx(1 - (n_early * 0.0035 + (100 - n_early) * 0.003) / 100 / 0.004)
     assert r["pooled"]["dr_window"]["mean"] == pytest.approx(1 - 0.0035 * 1.005 / 0.004)
-    p = subprocess.run(cmd[:-1] + ["100"], capture_output=True, text=True)
+    p = warm_runs.run(cmd[:-1] + ["100"])
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "shorter than the window" in p.stderr
 
 
@@ -661,12 +658,12 @@ def test_repack_stats_keeps_every_value_and_compresses(tmp_path):
         h["policy_map/mean_action"], h["pdf/joint"] = np.full((3, 3), np.nan), np.ones((4, 4))
         h["pdf"].attrs["note"] = "density"
     cmd = [sys.executable, str(root / "benchmarks" / "repack_stats.py")]
-    p = subprocess.run(cmd + [str(f)], capture_output=True, text=True)
+    p = warm_runs.run(cmd + [str(f)])
     assert p.returncode == 0, p.stderr
     with h5py.File(f, "r") as h:
         assert np.array_equal(h["snapshots/u"][()], snap) and h["snapshots/u"].compression == "gzip"
         assert h["timeseries/t"].compression is None                    # small arrays stay plain
         assert h.attrs["dr"] == 0.25 and np.isnan(h.attrs["saturated_fraction"])
         assert np.isnan(h["policy_map/mean_action"][()]).all() and h["pdf"].attrs["note"] == "density"
-    p = subprocess.run(cmd + [str(tmp_path / "none.h5")], capture_output=True, text=True)
+    p = warm_runs.run(cmd + [str(tmp_path / "none.h5")])
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "no file" in p.stderr

@@ -1,7 +1,6 @@
 """benchmarks/make_paper_field.py: the tiling's memory measure and the field's checksum."""
 import json
 import os
-import subprocess
 import sys
 
 import torch
@@ -10,6 +9,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 import make_paper_field as M  # noqa: E402
 import solver as S  # noqa: E402
+import warm_runs  # noqa: E402
 
 
 def test_tile_memory_is_one_for_a_tiled_field_and_small_for_noise():
@@ -24,11 +24,10 @@ def test_tile_memory_is_one_for_a_tiled_field_and_small_for_noise():
 
 def test_spin_up_writes_the_field_its_checksum_and_statistics(tmp_path):
     out = tmp_path / "fields" / "f.h5"
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "make_paper_field.py"), "--preset", "demo",
-                        "--bank", os.path.join(ROOT, "data", "demo_field.h5"), "--tile", "1", "1", "--time", "0.2",
-                        "--every", "0.1", "--device", "cpu", "--out", str(out), "--stats", str(tmp_path / "st")],
-                       capture_output=True, text=True, timeout=300, cwd=tmp_path,
-                       env={**os.environ, "OMP_NUM_THREADS": "1"})
+    r = warm_runs.run([sys.executable, os.path.join(ROOT, "benchmarks", "make_paper_field.py"), "--preset", "demo",
+                       "--bank", os.path.join(ROOT, "data", "demo_field.h5"), "--tile", "1", "1", "--time", "0.2",
+                       "--every", "0.1", "--device", "cpu", "--out", str(out), "--stats", str(tmp_path / "st")],
+                      timeout=300, cwd=tmp_path, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.load(open(tmp_path / "fields" / "f.json"))
     assert s["sha256"] == S.field_sha256(S.load_field(str(out)))   # what refine_es.py records

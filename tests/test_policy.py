@@ -399,9 +399,9 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
     the evaluate.py numbers added; a summary whose learnt case ran the same weights from another file is
     this policy's, and one whose case ran other weights is refused (exit 2)."""
     import json
-    import subprocess
     import sys
     import solver as S
+    import warm_runs
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     torch.manual_seed(0)
     net = policy.PolicyNet()
@@ -419,7 +419,7 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
         return p
     out = tmp_path / "ship" / "gru_marl_mfu.pt"
     cmd = [sys.executable, os.path.join(root, "benchmarks", "ship_policy.py"), "--policy", str(src), "--out", str(out)]
-    r = subprocess.run(cmd + ["--eval", f"mfu={summary('good.json', src)}"], capture_output=True, text=True)
+    r = warm_runs.run(cmd + ["--eval", f"mfu={summary('good.json', src)}"])
     assert r.returncode == 0, r.stderr
     shipped, meta = policy.load_policy(out)
     for k, v in net.state_dict().items():
@@ -429,14 +429,14 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
     assert meta["shipped_from_sha256"] == S.file_sha256(src)
     assert json.load(open(out.with_suffix(".json")))["shipped_dr"]["mfu"]["dr_se"] == 0.01
     # an evaluate.py --policy NAME=PATH case is found by the file's sha256
-    r = subprocess.run(cmd + ["--eval", f"long={summary('named.json', src, 'mine')}"], capture_output=True, text=True)
+    r = warm_runs.run(cmd + ["--eval", f"long={summary('named.json', src, 'mine')}"])
     assert r.returncode == 0, r.stderr
     assert policy.load_policy(out)[1]["shipped_dr"]["long"]["case"] == "mine"
     # a summary of the shipped copy counts as the source's when shipping again
     copy = tmp_path / "copy.pt"
     copy.write_bytes(out.read_bytes())
-    r = subprocess.run(cmd + ["--eval", f"mfu={summary('good.json', src)}", "--eval",
-                              f"paper={summary('copy.json', copy, 'mine')}"], capture_output=True, text=True)
+    r = warm_runs.run(cmd + ["--eval", f"mfu={summary('good.json', src)}", "--eval",
+                             f"paper={summary('copy.json', copy, 'mine')}"])
     assert r.returncode == 0, r.stderr
     assert set(policy.load_policy(out)[1]["shipped_dr"]) == {"mfu", "paper"}
     # the same weights saved again with other metadata (a later ES generation that kept its deployed
@@ -445,11 +445,10 @@ def test_ship_policy_adds_the_evaluation_of_that_file_and_refuses_another(tmp_pa
     policy.save_policy(resaved, net, {"generations": 8})
     assert S.file_sha256(resaved) != S.file_sha256(src)
     assert policy.weights_sha256(policy.load_policy(resaved)[0]) == policy.weights_sha256(net)
-    r = subprocess.run(cmd + ["--eval", f"resaved={summary('resaved.json', resaved, 'es')}"], capture_output=True,
-                       text=True)
+    r = warm_runs.run(cmd + ["--eval", f"resaved={summary('resaved.json', resaved, 'es')}"])
     assert r.returncode == 0, r.stderr
     assert policy.load_policy(out)[1]["shipped_dr"]["resaved"]["case"] == "es"
     before = out.read_bytes()
-    r = subprocess.run(cmd + ["--eval", f"mfu={summary('bad.json', other)}"], capture_output=True, text=True)
+    r = warm_runs.run(cmd + ["--eval", f"mfu={summary('bad.json', other)}"])
     assert r.returncode == 2 and len(r.stderr.splitlines()) == 1 and "not " in r.stderr, r.stderr
     assert out.read_bytes() == before

@@ -13,6 +13,7 @@ import torch
 
 import policy as P
 import pretrain_marl as pm
+import warm_runs
 from side_by_side import side_by_side
 
 SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrain_marl.py")
@@ -228,9 +229,12 @@ def test_penalties_match_their_definitions():
 
 
 # --- the script: resume, errors --------------------------------------------------------------------
-def run(tmp_path, *extra):
-    return subprocess.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), *TINY, *extra],
-                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+def run(tmp_path, *extra, cold=False):
+    """The script in a warm child (tests/warm_runs.py); cold=True: in a new interpreter, as for the
+    uninterrupted runs that the chunked ones are held against (the two sides then share nothing of an
+    interpreter's start)."""
+    return warm_runs.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), *TINY, *extra], cwd=tmp_path,
+                         timeout=300, cold=cold)
 
 
 def log_entries(path):
@@ -240,8 +244,8 @@ def log_entries(path):
 
 
 def resume(tmp_path, name, *extra):
-    return subprocess.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), "--run-name", name, "--resume",
-                           "--device", "cpu", *extra], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    return warm_runs.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), "--run-name", name, "--resume",
+                          "--device", "cpu", *extra], cwd=tmp_path, timeout=300)
 
 
 COMMON = ("--save-every", "1", "--eval-every", "2", "--noise-decay-actuations", "24", "--random-actuations", "2")
@@ -249,8 +253,9 @@ COMMON = ("--save-every", "1", "--eval-every", "2", "--noise-decay-actuations", 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    """The uninterrupted 3-episode run with COMMON, started in the background when a test first asks
-    for it; calling the fixture's value waits for it and gives (its runs folder, its CompletedProcess).
+    """The uninterrupted 3-episode run with COMMON, started in the background (a new interpreter: the
+    chunked runs held against it are warm children) when a test first asks for it; calling the
+    fixture's value waits for it and gives (its runs folder, its CompletedProcess).
     Nothing before the end of an episode depends on --episodes (the noise decays over a fixed
     --noise-decay-actuations), so its first two episodes are also the 2-episode run's."""
     d = tmp_path_factory.mktemp("uninterrupted")
@@ -306,7 +311,7 @@ def test_overlapped_updates_lag_the_actor_and_resume_exactly(tmp_path, uninterru
     lag = ("--episodes", "2", "--overlap-updates", "streams", *COMMON)
     chunked = lambda: (run(tmp_path, "--run-name", "b", "--time-budget", "0.001", *lag),   # noqa: E731
                        resume(tmp_path, "b", "--overlap-updates", "streams"))
-    a, (b, r) = side_by_side(lambda: run(tmp_path, "--run-name", "a", *lag), chunked)
+    a, (b, r) = side_by_side(lambda: run(tmp_path, "--run-name", "a", *lag, cold=True), chunked)
     base, off = uninterrupted()
     for p in (a, b, r, off):
         assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
@@ -364,7 +369,7 @@ def test_flush_schedule_makes_a_fresh_machine_resume_exact(tmp_path):
         os.remove(tmp_path / "c" / "buffer.pt")
         return resume(tmp_path, "c", "--time-budget", "0.001")
 
-    a, rb, rc = side_by_side(lambda: run(tmp_path, "--run-name", "a", *flush), on_schedule, off_schedule)
+    a, rb, rc = side_by_side(lambda: run(tmp_path, "--run-name", "a", *flush, cold=True), on_schedule, off_schedule)
     assert a.returncode == 0, a.stderr[-2000:]
     la = log_entries(tmp_path / "a" / "log.jsonl")
     assert [e["kind"] for e in la] == ["train", "train", "eval", "flush", "train", "train", "eval"]  # the final eval stands for the 4th
@@ -430,8 +435,8 @@ def test_bad_arguments_fail_with_one_line(tmp_path, capsys, argv, message):
 
 
 def test_bad_argument_exit_status_from_the_command_line(tmp_path):
-    r = subprocess.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), "--gamma", "1.5"],
-                       capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    r = warm_runs.run([sys.executable, SCRIPT, "--runs-dir", str(tmp_path), "--gamma", "1.5"], cwd=tmp_path,
+                      timeout=120)
     assert r.returncode == 2 and r.stderr.strip().startswith("error:") and len(r.stderr.strip().splitlines()) == 1
 
 

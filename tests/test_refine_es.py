@@ -13,6 +13,7 @@ import torch
 import policy as P
 import refine_es as R
 import solver as S
+import warm_runs
 from side_by_side import side_by_side
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -79,8 +80,10 @@ def es_cmd(d, name, *extra, gens=2):
             "--run-name", name, *extra]
 
 
-def run(cmd, cwd):
-    r = subprocess.run(cmd, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=600)
+def run(cmd, cwd, cold=False):
+    """cmd in a warm child (tests/warm_runs.py); cold=True (an uninterrupted run that resumed ones are
+    held against) or a torchrun launch: in a new interpreter."""
+    r = warm_runs.run(cmd, cwd=cwd, env=ENV, timeout=600, cold=cold)
     # a worker's own words (an abort's one line) come before torchrun's long failure report
     said = [x for x in r.stderr.replace("\r", "\n").splitlines() if re.search(r"error|terminate|Fatal", x, re.I)]
     assert r.returncode == 0, "\n".join(said[:20]) + "\n...\n" + r.stderr[-1500:]
@@ -96,8 +99,7 @@ def test_outputs_and_resume_after_kill_equals_uninterrupted(tiny_field):
 
     def killed():
         # kill during generation 2, then resume
-        p = subprocess.Popen(es_cmd(d, "killed", "--steps-per-actuation", "40", gens=3), cwd=d, env=ENV,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        p = warm_runs.start(es_cmd(d, "killed", "--steps-per-actuation", "40", gens=3), cwd=d, env=ENV)
         state = d / "runs" / "killed" / "es_state.pt"
         t0 = time.time()
         while not state.is_file() and time.time() - t0 < 300:
@@ -110,7 +112,7 @@ def test_outputs_and_resume_after_kill_equals_uninterrupted(tiny_field):
 
     def full_then_straight():
         run(es_cmd(d, "full", gens=3), d)
-        run(es_cmd(d, "straight", "--steps-per-actuation", "40", gens=3), d)
+        run(es_cmd(d, "straight", "--steps-per-actuation", "40", gens=3), d, cold=True)
 
     side_by_side(killed, full_then_straight)
     out = d / "runs" / "full"
@@ -273,8 +275,7 @@ def test_one_numbering_of_generations_and_strict_json(tiny_field):
                                        (["--sigma", "0"], "must be > 0"),
                                        (["--warm-start", "nope.pt"], "not found")])
 def test_bad_arguments(tiny_field, extra, msg):
-    r = subprocess.run(es_cmd(tiny_field, "bad", *extra), cwd=tiny_field, env=ENV, capture_output=True,
-                       text=True, timeout=300)
+    r = warm_runs.run(es_cmd(tiny_field, "bad", *extra), cwd=tiny_field, env=ENV, timeout=300)
     assert r.returncode != 0 and msg in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
@@ -316,8 +317,7 @@ def test_resume_reads_a_state_made_before_the_flags_were_renamed(tiny_field):
     args["grid"] = ",".join(str(args.pop(k)) for k in ("nx", "ny", "nz"))
     del args["det_index"], args["runs_dir"]
     torch.save(st, path)
-    r = subprocess.run(es_cmd(d, "old", "--resume", "--lambda-e", "0.3", gens=2), cwd=d, env=ENV,
-                       capture_output=True, text=True, timeout=300)
+    r = warm_runs.run(es_cmd(d, "old", "--resume", "--lambda-e", "0.3", gens=2), cwd=d, env=ENV, timeout=300)
     assert r.returncode == 2 and "--lambda-e 0.1 (given 0.3)" in r.stderr, r.stderr
     run(es_cmd(d, "old", "--resume", gens=2), d)
     assert torch.load(path, weights_only=True)["generation"] == 2
@@ -359,11 +359,9 @@ def test_resume_on_a_regenerated_field_re_measures_the_reference(tiny_field):
 def test_ctrl_c_is_one_line_and_status_130(tiny_field):
     d = tiny_field
     # more generations than it can finish before the signal: the first one logged, it is mid-run
-    # (SIGINT restored to its default in the child: a test run started in the background inherits it
-    # ignored, and Python then never raises KeyboardInterrupt)
-    p = subprocess.Popen(es_cmd(d, "ctrlc", "--steps-per-actuation", "40", gens=500), cwd=d, env=ENV,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # (a warm child raises KeyboardInterrupt on SIGINT, as Python started with SIGINT at its default does,
+    # also when the test run was started in the background with SIGINT ignored)
+    p = warm_runs.start(es_cmd(d, "ctrlc", "--steps-per-actuation", "40", gens=500), cwd=d, env=ENV)
     t0 = time.time()
     while not (d / "runs" / "ctrlc" / "es_log.jsonl").is_file() and time.time() - t0 < 120:
         time.sleep(0.1)
@@ -411,6 +409,5 @@ def test_resume_refuses_a_state_of_the_sensing_plane_guard(tiny_field):
     st = torch.load(path, weights_only=True)
     st["ref"]["urms_last"] = st["ref"].pop("uout_last")
     torch.save(st, path)
-    r = subprocess.run(es_cmd(d, "oldguard", "--resume", gens=2), cwd=d, env=ENV, capture_output=True, text=True,
-                       timeout=300)
+    r = warm_runs.run(es_cmd(d, "oldguard", "--resume", gens=2), cwd=d, env=ENV, timeout=300)
     assert r.returncode == 2 and "sensing-plane relaminarisation guard" in r.stderr, r.stderr

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import solver as S
+import warm_runs
 from side_by_side import side_by_side
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -35,14 +36,18 @@ def random_wall(cfg, batch=1, seed=1, amp=0.02):
 
 
 def test_poiseuille_second_order():
-    """Laminar steady state on a stretched grid: U and dp/dx converge at second order."""
+    """Laminar steady state on a stretched grid: U and dp/dx converge at second order. 300 steps
+    (15 time units, 7 of the slowest viscous mode's decay times 4/(pi^2 nu)) reach the discrete steady
+    state: the errors equal those after 1200 steps to 12 digits, and further steps leave U unchanged."""
     errs = []
     for nz in (12, 24):
         cfg = S.Config(lx=1.0, ly=1.0, nx=4, ny=4, nz=nz, gr=1.5, re_b=5.0, dt=0.05, det_index=2)
         f = S.Channel(cfg, dtype=F64)
         f.init_laminar()
-        f.advance(1200)
+        f.advance(300)
         U = f.u[0, :, 0, 0].numpy()
+        f.advance(20)
+        assert np.max(np.abs(f.u[0, :, 0, 0].numpy() - U)) < 1e-13      # steady
         err_u = np.max(np.abs(U - S.laminar_profile(f.grid.zc)))
         err_p = abs(f.scalars()["dpdx"].item() + 3 * cfg.nu) / (3 * cfg.nu)
         errs.append((err_u, err_p))
@@ -414,10 +419,10 @@ def test_bad_grid_and_files(tmp_path):
 
 def test_cli_runs_and_reports(tmp_path):
     out = tmp_path / "run"
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo",
-                        "--time", "0.3", "--stats-from", "0.1", "--save-every", "100", "--device", "cpu",
-                        "--runs-dir", str(tmp_path), "--run-name", "run"],
-                       capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    r = warm_runs.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo",
+                       "--time", "0.3", "--stats-from", "0.1", "--save-every", "100", "--device", "cpu",
+                       "--runs-dir", str(tmp_path), "--run-name", "run"],
+                      env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr
     s = json.load(open(out / "summary.json"))
     for k in ("re_tau", "u_tau", "dpdx_mean", "bulk_velocity", "max_divergence", "steps",
@@ -426,10 +431,9 @@ def test_cli_runs_and_reports(tmp_path):
     assert os.path.isfile(out / "field.h5")
     # statistics start at --stats-from even when no restart file falls in between
     assert s["stats_samples"] >= 1 and os.path.isfile(out / "profiles.npz")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo",
-                        "--init", str(tmp_path / "nope.h5"), "--runs-dir", str(tmp_path),
-                        "--run-name", "run"],
-                       capture_output=True, text=True)
+    r = warm_runs.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo",
+                       "--init", str(tmp_path / "nope.h5"), "--runs-dir", str(tmp_path),
+                       "--run-name", "run"])
     assert r.returncode != 0 and "error: field file not found" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
@@ -476,10 +480,10 @@ def test_cli_reports_a_blow_up_at_its_step_and_keeps_no_restart_of_it(tmp_path):
     f.w[0, 5, 3, 3] = float("inf")
     S.save_field(str(tmp_path / "bad.h5"), f)
     out = tmp_path / "run"
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
-                        "--time", "2", "--save-every", "1", "--init", str(tmp_path / "bad.h5"),
-                        "--runs-dir", str(tmp_path), "--run-name", "run"],
-                       capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    r = warm_runs.run([sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
+                       "--time", "2", "--save-every", "1", "--init", str(tmp_path / "bad.h5"),
+                       "--runs-dir", str(tmp_path), "--run-name", "run"],
+                      env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 2, r.stderr
     err = [ln for ln in r.stderr.replace("\r", "\n").splitlines() if ln.startswith("error:")]
     assert len(err) == 1 and "became unstable" in err[0] and "(step 1)" in err[0], r.stderr
@@ -491,15 +495,14 @@ def test_cli_refuses_a_previous_run_unless_resumed_or_overwritten(tmp_path):
     base = [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
             "--time", "0.034", "--runs-dir", str(tmp_path), "--run-name", "run"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    assert subprocess.run(base, capture_output=True, env=env).returncode == 0
+    assert warm_runs.run(base, env=env).returncode == 0
     first = json.load(open(out / "summary.json"))
-    r = subprocess.run(base, capture_output=True, text=True, env=env)
+    r = warm_runs.run(base, env=env)
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "--overwrite" in r.stderr, r.stderr
     assert json.load(open(out / "summary.json")) == first     # untouched
-    r = subprocess.run(base[:-6] + ["--time", "0.068", *base[-4:], "--resume"], capture_output=True, text=True,
-                       env=env)
+    r = warm_runs.run(base[:-6] + ["--time", "0.068", *base[-4:], "--resume"], env=env)
     assert r.returncode == 0 and json.load(open(out / "summary.json"))["steps"] == 8, r.stderr
-    r = subprocess.run(base + ["--overwrite"], capture_output=True, text=True, env=env)
+    r = warm_runs.run(base + ["--overwrite"], env=env)
     assert r.returncode == 0 and json.load(open(out / "summary.json"))["steps"] == 4, r.stderr
 
 
@@ -509,14 +512,13 @@ def test_cli_dt_sets_the_step_and_a_resume_keeps_it(tmp_path):
     base = [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu",
             "--runs-dir", str(tmp_path), "--run-name", "run"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run(base + ["--time", "0.068", "--dt", "0.017"], capture_output=True, text=True, env=env)
+    r = warm_runs.run(base + ["--time", "0.068", "--dt", "0.017"], env=env)
     s = json.load(open(tmp_path / "run" / "summary.json"))
     assert r.returncode == 0 and s["steps"] == 4 and s["dt"] == 0.017, r.stderr
-    r = subprocess.run(base + ["--time", "0.136", "--resume"], capture_output=True, text=True, env=env)
+    r = warm_runs.run(base + ["--time", "0.136", "--resume"], env=env)
     s = json.load(open(tmp_path / "run" / "summary.json"))
     assert r.returncode == 0 and s["steps"] == 8 and s["dt"] == 0.017, r.stderr
-    r = subprocess.run(base + ["--time", "0.2", "--resume", "--dt", "0.0085"], capture_output=True, text=True,
-                       env=env)
+    r = warm_runs.run(base + ["--time", "0.2", "--resume", "--dt", "0.0085"], env=env)
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "--dt 0.017" in r.stderr, r.stderr
 
 
@@ -551,12 +553,12 @@ def test_cli_resume_equals_uninterrupted(tmp_path):
 
     def chunked():
         for t, extra in (("0.17", []), ("0.34", ["--resume"])):
-            r = subprocess.run(base + ["--time", t, "--run-name", "b", *extra], capture_output=True,
-                               text=True, env=env)
+            r = warm_runs.run(base + ["--time", t, "--run-name", "b", *extra], env=env)
             assert r.returncode == 0, r.stderr
 
-    r, _ = side_by_side(lambda: subprocess.run(base + ["--time", "0.34", "--run-name", "a"], capture_output=True,
-                                               text=True, env=env), chunked)
+    # the uninterrupted run in a new interpreter, the chunks in warm children (tests/warm_runs.py)
+    r, _ = side_by_side(lambda: warm_runs.run(base + ["--time", "0.34", "--run-name", "a"], env=env, cold=True),
+                        chunked)
     assert r.returncode == 0, r.stderr
     sa, sb = (json.load(open(tmp_path / d / "summary.json")) for d in "ab")
     assert sa["steps"] == sb["steps"] == 40 and sa["stats_samples"] == sb["stats_samples"] > 0
@@ -893,10 +895,10 @@ def test_cfl_max_flag_stops_a_run_at_its_threshold(tmp_path):
     speed = float(S.max_speed(f.u, f.v, f.w, f.c)[0])
     f.v += (1.7 / cfg.dt - speed) * f.grid.dy            # dt*(|u|/dx + |v|/dy) = 1.7
     S.save_field(str(tmp_path / "fast.h5"), f)
-    run = lambda *extra, name: subprocess.run(
+    run = lambda *extra, name: warm_runs.run(
         [sys.executable, os.path.join(ROOT, "solver.py"), "--preset", "demo", "--device", "cpu", "--time",
          str(3 * cfg.dt), "--save-every", "1", "--init", str(tmp_path / "fast.h5"), "--runs-dir", str(tmp_path),
-         "--run-name", name, *extra], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+         "--run-name", name, *extra], env={**os.environ, "OMP_NUM_THREADS": "1"})
     r, r2 = side_by_side(lambda: run(name="a"), lambda: run("--cfl-max", "2", name="b"))
     assert r.returncode == 2 and "CFL > 1.5" in r.stderr, r.stderr
     assert r2.returncode == 0, r2.stderr
