@@ -8,6 +8,14 @@ In each folder the first-window DR is against the non-actuated run over the same
 field and start, as in the ES episode), and the whole-window DR against the non-actuated run's whole
 window, as evaluate.py reports it. With more than one start the paired difference is given as mean and
 standard error over the starts.
+
+--offsets 10,20 also gives the DR of the same window started that many t.u. later (against the
+non-actuated run over the same times): what a search that settled that much longer would have scored.
+
+    python benchmarks/window_dr.py results/paper/eval/parts/es --offsets 5,10,20,40
+
+--blocks 30,150 cuts the whole run at those times (t.u. after its first sample) and gives each piece's DR
+against the non-actuated run's whole window, as evaluate.py reads the whole: how the DR moves over the run.
 """
 import argparse
 import json
@@ -30,18 +38,38 @@ def series(path):
         return f["timeseries/t"][:], f["timeseries/dpdx"][:]
 
 
-def window_dr(folder, case, window):
-    """(first-window DR, whole-window DR, t0, t1 of the first window, samples in it) of one run folder."""
+def window_dr(folder, case, window, offset=0.0):
+    """(DR over the window that starts offset t.u. after the first sample, whole-window DR, t0, t1 of that
+    window, samples in it) of one run folder; the window's DR against the non-actuated run over the same times."""
     t0, p0 = series(os.path.join(folder, "stats_noctrl.h5"))
     t, p = series(os.path.join(folder, f"stats_{case}.h5"))
-    eps = 1e-9 * max(1.0, window)                       # sample times are sums of float steps
-    w, w0 = t <= t[0] + window + eps, t0 <= t[0] + window + eps
-    if min(t[-1], t0[-1]) < t[0] + window - eps:
-        raise ValueError(f"{folder}: the runs are shorter than the window of {window} t.u.")
+    eps = 1e-9 * max(1.0, window + offset)              # sample times are sums of float steps
+    a, b = t[0] + offset - eps, t[0] + offset + window + eps
+    w, w0 = (t > a) & (t <= b), (t0 > a) & (t0 <= b)
+    if offset == 0:
+        w, w0 = t <= b, t0 <= b
+    if min(t[-1], t0[-1]) < b - 2 * eps:
+        raise ValueError(f"{folder}: the runs are shorter than the window of {window} t.u."
+                         + (f" started {offset} t.u. in" if offset else ""))
     if w.sum() != w0.sum() or not np.allclose(t[w], t0[w0]):
         raise ValueError(f"{folder}: {case} and noctrl were not sampled at the same times")
     return (float(P.drag_reduction(p[w].mean(), p0[w0].mean())), float(P.drag_reduction(p.mean(), p0.mean())),
             float(t[w][0]), float(t[w][-1]), int(w.sum()))
+
+
+def block_dr(folder, case, cuts):
+    """DR of each piece of the run cut at `cuts` (t.u. after its first sample) against the non-actuated
+    run's whole-window mean: {"from-to": DR}."""
+    _, p0 = series(os.path.join(folder, "stats_noctrl.h5"))
+    t, p = series(os.path.join(folder, f"stats_{case}.h5"))
+    edges = [0.0, *cuts, float("inf")]
+    out = {}
+    for a, b in zip(edges[:-1], edges[1:]):
+        m = (t >= t[0] + a - 1e-9) & (t < t[0] + b - 1e-9)
+        if not m.any():
+            raise ValueError(f"{folder}: no samples of {case} between {a:g} and {b:g} t.u.")
+        out[f"{a:g}-{b:g}" if np.isfinite(b) else f"{a:g}-end"] = float(P.drag_reduction(p[m].mean(), p0.mean()))
+    return out
 
 
 def main(argv=None):
@@ -50,21 +78,55 @@ def main(argv=None):
     ap.add_argument("--case", default="es", help="the controlled case (stats_CASE.h5)")
     ap.add_argument("--window", type=float, default=29.75, help="length of the first window in t.u. (ES: 70 x 0.425)")
     ap.add_argument("--out", default="", help="JSON file for the per-start rows and the pooled numbers (atomic)")
+    ap.add_argument("--offsets", default="", help="comma-separated t.u.: the same window also started that much "
+                                                  "later, each against the non-actuated run over the same times")
+    ap.add_argument("--blocks", default="", help="comma-separated t.u.: the whole run cut there, each piece's DR "
+                                                 "against the non-actuated run's whole window")
     a = ap.parse_args(argv)
     try:
+        try:
+            cuts = [float(x) for x in a.blocks.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(f"--blocks: expected comma-separated numbers, got {a.blocks!r}") from None
+        if cuts != sorted(cuts) or any(not c > 0 for c in cuts):
+            raise ValueError(f"--blocks must be increasing and > 0, got {a.blocks}")
         if not a.window > 0:
             raise ValueError(f"--window must be > 0, got {a.window}")
+        try:
+            offsets = [float(x) for x in a.offsets.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(f"--offsets: expected comma-separated numbers, got {a.offsets!r}") from None
+        if any(not o > 0 for o in offsets):
+            raise ValueError(f"--offsets must be > 0, got {a.offsets}")
         rows = [dict(folder=d, **dict(zip(("dr_window", "dr_whole", "t_from", "t_to", "samples"),
-                                          window_dr(d, a.case, a.window)))) for d in a.folders]
+                                          window_dr(d, a.case, a.window))),
+                     dr_window_from={f"{o:g}": window_dr(d, a.case, a.window, o)[0] for o in offsets},
+                     dr_blocks=block_dr(d, a.case, cuts) if cuts else {})
+                for d in a.folders]
     except (OSError, ValueError, KeyError) as e:
         sys.exit(f"window_dr.py: error: {e}")
+    pooled = {k: mean_se([r[k] for r in rows]) for k in ("dr_window", "dr_whole")}
+    pooled["whole_minus_window"] = mean_se([r["dr_whole"] - r["dr_window"] for r in rows])
+    later = {f"dr_window_from_{o:g}": mean_se([r["dr_window_from"][f"{o:g}"] for r in rows]) for o in offsets}
+    mean_row = lambda vals: "| mean ± s.e. | " + " | ".join(f"{m:.3f} ± {s:.3f}" for m, s in vals) + " |"  # noqa: E731
     print(f"| start | DR, first {a.window:g} t.u. | DR, whole window | difference |\n|---|---|---|---|")
     for r in rows:
         print(f"| {r['folder']} | {r['dr_window']:.3f} | {r['dr_whole']:.3f} | {r['dr_whole'] - r['dr_window']:+.3f} |")
-    pooled = {k: mean_se([r[k] for r in rows]) for k in ("dr_window", "dr_whole")}
-    pooled["whole_minus_window"] = mean_se([r["dr_whole"] - r["dr_window"] for r in rows])
     if len(rows) > 1:
-        print("| mean ± s.e. | " + " | ".join(f"{m:.3f} ± {s:.3f}" for m, s in pooled.values()) + " |")
+        print(mean_row(pooled.values()))
+    if offsets:
+        print("\n| start | " + " | ".join(f"DR, {a.window:g} t.u. from +{o:g}" for o in offsets) + " |\n|---|"
+              + "---|" * len(offsets))
+        for r in rows:
+            print(f"| {r['folder']} | " + " | ".join(f"{v:.3f}" for v in r["dr_window_from"].values()) + " |")
+        if len(rows) > 1:
+            print(mean_row(later.values()))
+    if cuts:
+        keys = list(rows[0]["dr_blocks"])
+        print("\n| start | " + " | ".join(f"DR over {k} t.u." for k in keys) + " |\n|---|" + "---|" * len(keys))
+        for r in rows:
+            print(f"| {r['folder']} | " + " | ".join(f"{r['dr_blocks'][k]:.3f}" for k in keys) + " |")
+    pooled.update(later)
     if a.out:
         S.write_json(a.out, dict(what=f"DR of {a.case} over its first {a.window} t.u. against its whole window "
                                       "(benchmarks/window_dr.py)", case=a.case, window=a.window, starts=rows,

@@ -641,6 +641,16 @@ def test_window_dr_compares_the_first_window_with_the_whole(tmp_path):
     assert r["pooled"]["dr_window"]["mean"] == pytest.approx(1 - 0.0035 * 1.005 / 0.004)
     p = warm_runs.run(cmd[:-1] + ["100"])
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "shorter than the window" in p.stderr
+    # the same window started later reads the settled drag; the run cut into pieces, each against the
+    # non-actuated whole window
+    p = warm_runs.run(cmd + ["--offsets", "10.5,20", "--blocks", "10.1", "--out", str(out)])
+    assert p.returncode == 0, p.stderr
+    r0 = json.loads(out.read_text())["starts"][0]
+    assert r0["dr_window_from"] == pytest.approx({"10.5": 0.25, "20": 0.25})
+    assert r0["dr_blocks"] == pytest.approx({"0-10.1": 0.125, "10.1-end": 0.25})
+    for bad in (["--offsets", "-1"], ["--offsets", "x"], ["--blocks", "20,10"], ["--offsets", "35"]):
+        p = warm_runs.run(cmd + bad)
+        assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "error" in p.stderr, bad
 
 
 def test_repack_stats_keeps_every_value_and_compresses(tmp_path):
