@@ -1293,6 +1293,16 @@ def _es_score(log, summary):
     return float(np.nanmax(gd[1])) if gd else float("nan")
 
 
+def _profile_shear_excess(c):
+    """C_f from the mean profile's wall gradient over C_f = 2 u_tau^2 / U_b^2 from the pressure gradient,
+    minus 1 (NaN without profiles)."""
+    if not _profile_ok(c):
+        return float("nan")
+    zc, U = c.data["grid/zc"], c.data["profiles/U"]
+    u_b = float(c.a("re_b")) * c.nu if np.isfinite(c.a("re_b")) else bulk_velocity(zc, U)
+    return cf_from_wall_shear(zc, U, c.nu, u_b) / (2.0 * c.u_tau**2 / u_b**2) - 1.0
+
+
 def tab_unreg(cases, es, cfg, w: Writer):
     sub = Path(cfg.unreg) if cfg.unreg else Path(cfg.run_dir) / "unreg"
     if not sub.is_dir():
@@ -1321,6 +1331,9 @@ def tab_unreg(cases, es, cfg, w: Writer):
         + [c_sci(-float(c.a("wall_power")), 1) for c, _ in runs],
         [cell("P_p", r"$\mathcal{P}_p$")] + [c_sci(float(c.a("pumping_power")), 2) for c, _ in runs],
         [cell("momentum residual")] + [c_pct(float(c.a("momentum_residual"))) for c, _ in runs],
+        # the paper does not define its residual: the mean profile's wall shear against the momentum
+        # balance (2 u_tau^2, from dp/dx) is the other reading, the one tab_fik_check gives
+        [cell("mean-profile wall shear / balance - 1")] + [c_pct(_profile_shear_excess(c), 1) for c, _ in runs],
     ]
     wtxt = " and ".join(f"{x:.0f}" for x in dict.fromkeys(win) if np.isfinite(x)) or "?"
     Table("tab_unreg", "tab:unreg",

@@ -297,6 +297,10 @@ def test_tab_unreg_sets_both_searches_side_by_side(full):
         assert float(rows["(E0 - E)/E0"][col]) == pytest.approx(float(a["net_saving"]))
         assert float(rows["W_w"][col]) == pytest.approx(float(a["wall_power"]))
         assert float(rows["work on the fluid (-W_w)"][col]) == pytest.approx(-float(a["wall_power"]))
+    # the mean-profile reading of the momentum residual is tab_fik_check's wall-shear C_f over C_f
+    chk = {r["case"]: r for r in read_csv(folder / "tables" / "tab_fik_check.csv")}
+    ratio = float(chk["es"]["cf_wall_shear"]) / float(chk["es"]["cf"])
+    assert float(rows["mean-profile wall shear / balance - 1"]["regularised"]) == pytest.approx(ratio - 1, abs=1e-9)
 
 
 def test_missing_case_and_unknown_case(tmp_path):
