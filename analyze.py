@@ -945,7 +945,10 @@ def fig_quadrant(cases, cfg, w: Writer):
     n = len(ok)
     fig, axs = plt.subplots(1, n, figsize=(max(COL, 1.75 * n), 2.0), constrained_layout=True,
                             squeeze=False, sharey=True)
-    for ax, c in zip(axs[0], ok):
+    # files without pdf/quadrant_sensed sampled the plane at the sensing instants only: their shares are of
+    # those instants, not of the time (marked † as in tab_quadrant)
+    sensed_only = [not c.has("pdf/quadrant_sensed") for c in ok]
+    for ax, c, old in zip(axs[0], ok, sensed_only):
         ue, we, P = c.data["pdf/u_edges"], c.data["pdf/w_edges"], np.asarray(c.data["pdf/joint"], float)
         uc, wc = 0.5 * (ue[1:] + ue[:-1]), 0.5 * (we[1:] + we[:-1])
         pmax = np.nanmax(P) if np.nanmax(P) > 0 else 1.0
@@ -959,15 +962,16 @@ def fig_quadrant(cases, cfg, w: Writer):
             box = dict(boxstyle="round,pad=0.2", fc="white", ec=c.color, lw=0.6)
             for q, (x, y, ha, va) in enumerate(((0.97, 0.97, "right", "top"), (0.03, 0.97, "left", "top"),
                                                 (0.03, 0.03, "left", "bottom"), (0.97, 0.03, "right", "bottom"))):
-                ax.text(x, y, f"Q{q + 1}: {100 * occ[q]:.0f}% of time", transform=ax.transAxes, ha=ha, va=va,
+                ax.text(x, y, f"Q{q + 1}: {100 * occ[q]:.0f}%", transform=ax.transAxes, ha=ha, va=va,
                         fontsize=5, bbox=box)
-        ax.set_title(c.label, color=c.color, fontsize=8)
+        ax.set_title(c.label + (" †" if old else ""), color=c.color, fontsize=8)
         ax.set_xlabel("$u'^+$")
         ax.set_xlim(ue[0], ue[-1])
         ax.set_ylim(we[0], we[-1])
     axs[0, 0].set_ylabel("$w'^+$")
     fig.suptitle("joint PDF at $z_d$ (wall units of each case's own $u_\\tau$); boxes: the fraction of the "
-                 "time spent in each quadrant", fontsize=7)
+                 "time spent in each quadrant" + ("; †: of the sensing instants only" if any(sensed_only) else ""),
+                 fontsize=7)
     w.figure(fig, "quadrant")
 
 
