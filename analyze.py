@@ -1100,6 +1100,12 @@ def _profile_ok(c):
     return c.has("profiles/U", "profiles/uw")
 
 
+def _bulk(c):
+    """U_b of a case: from its Re_b where recorded, else the bulk of its mean profile."""
+    return float(c.a("re_b")) * c.nu if np.isfinite(c.a("re_b")) else bulk_velocity(c.data["grid/zc"],
+                                                                                     c.data["profiles/U"])
+
+
 def tab_decomp(cases, cfg, w: Writer):
     ok = [c for c in cases.values() if _profile_ok(c)]
     if not ok:
@@ -1112,7 +1118,7 @@ def tab_decomp(cases, cfg, w: Writer):
         rows.append([_label_cell(c)] + [c_num(x, ".3f") for x in
                                         decomp_values(c, c.u_tau if scaling == "own" else ut0)])
         rd = renard_deck(zc, U, uw, c.nu)
-        u_b = float(c.a("re_b")) * c.nu if np.isfinite(c.a("re_b")) else rd["u_b"]
+        u_b = _bulk(c)
         fk = fik(zc, uw, c.nu, u_b)
         cf = 2.0 * c.u_tau**2 / u_b**2
         cf0 = 2.0 * ut0**2 / u_b**2
@@ -1299,12 +1305,11 @@ def _es_score(log, summary):
 
 def _profile_shear_excess(c):
     """C_f from the mean profile's wall gradient over C_f = 2 u_tau^2 / U_b^2 from the pressure gradient,
-    minus 1 (NaN without profiles)."""
+    minus 1, as tab_fik_check's two C_f columns (NaN without profiles)."""
     if not _profile_ok(c):
         return float("nan")
-    zc, U = c.data["grid/zc"], c.data["profiles/U"]
-    u_b = float(c.a("re_b")) * c.nu if np.isfinite(c.a("re_b")) else bulk_velocity(zc, U)
-    return cf_from_wall_shear(zc, U, c.nu, u_b) / (2.0 * c.u_tau**2 / u_b**2) - 1.0
+    u_b = _bulk(c)
+    return cf_from_wall_shear(c.data["grid/zc"], c.data["profiles/U"], c.nu, u_b) / (2.0 * c.u_tau**2 / u_b**2) - 1.0
 
 
 def tab_unreg(cases, es, cfg, w: Writer):

@@ -34,6 +34,12 @@ pack_cache() {
   return 0
 }
 trap pack_cache EXIT
+ran_weights() {   # the weights (policy.weights_sha256) case $2 of an evaluation summary $1 ran, '' if unrecorded
+  python -c "import json, sys; print(json.load(open(sys.argv[1]))['cases'][sys.argv[2]].get('policy_weights_sha256') or '')" "$1" "$2"
+}
+weights() {   # policy.weights_sha256 of a policy file, whatever metadata it holds
+  python -c "import sys, policy as P; print(P.weights_sha256(P.load_policy(sys.argv[1])[0]))" "$1"
+}
 gens_done() {   # generations in an ES state file (0 without one)
   [ -f "$1" ] || { echo 0; return; }
   python -c "import sys, torch; print(torch.load(sys.argv[1], weights_only=True)['generation'])" "$1"
@@ -58,10 +64,10 @@ unreg_eval() {   # tab:unreg: both searches' selected candidates over the same 1
   local PU=runs/es_unreg/policy_deployed.pt; [ -f "$PU" ] || PU=results/paper/es_unreg/policy_deployed.pt
   local PR=runs/$RUN/policy_deployed.pt; [ -f "$PR" ] || PR=$KEEP/policy_deployed.pt
   local K=${UNKEEP:-results/paper/eval/unreg} wu need LEFT F
-  wu=$(python -c "import sys, policy as P; print(P.weights_sha256(P.load_policy(sys.argv[1])[0]))" "$PU")
+  wu=$(weights "$PU")
   local s=runs/eval_unreg/summary.json
   { [ -f "$s" ] && [ ! -f runs/eval_unreg/checkpoint.pt ]; } || s=$K/summary.json
-  if [ -f "$s" ] && [ "$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['cases']['es_unreg'].get('policy_weights_sha256') or '')" "$s")" = "$wu" ]; then
+  if [ -f "$s" ] && [ "$(ran_weights "$s" es_unreg)" = "$wu" ]; then
     echo "done: the Appendix A search and its 100 t.u. evaluation are complete"; exit 0
   fi
   need=${EVAL_UNREG_EST:-150}; [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
@@ -104,14 +110,14 @@ part_done() {   # finished on this machine (its files came back with that call),
   python -c "import os, sys, evaluate as E; sys.exit(0 if E.phase_averaged(os.path.dirname(sys.argv[1])) else 1)" "$s" \
     || { echo "evaluation part $1 predates the phase-averaged plane statistics: it runs again"; return 1; }
   [ "$1" = es ] || return 0
-  ran=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['cases']['es'].get('policy_weights_sha256') or '')" "$s")
+  ran=$(ran_weights "$s" es)
   { [ -z "$ran" ] || [ "$ran" = "$W" ]; } && return 0
   echo "evaluation part es ran other weights than $POL deploys now: it runs again"; return 1
 }
 evaluate_parts() {   # part es, then part gru, each started only when its estimate (EVAL_EST) fits the time left
   POL=runs/$RUN/policy_deployed.pt; [ -f "$POL" ] || POL=$KEEP/policy_deployed.pt
   # the controller, whatever metadata its file holds: part_done compares it with what a kept part es ran
-  W=$(python -c "import sys, policy as P; print(P.weights_sha256(P.load_policy(sys.argv[1])[0]))" "$POL")
+  W=$(weights "$POL")
   local part need LEFT CASES F
   for part in es gru; do
     part_done $part && continue

@@ -14,9 +14,10 @@ from the same bank member are two starts.
 
     python benchmarks/pool_members.py results/paper/eval/field_*/summary.json results/paper/eval/summary.json
 
-Per case: the mean over starts of the per-start DR with its standard error (spread / sqrt(n)), the
+Per case: the mean over starts of the per-start DR with its standard error (spread / sqrt(n)); the
 DR of the pooled means, 1 - mean(dp/dx of the case) / mean(dp/dx uncontrolled), the same starts in
-both, with the standard error the runs' own block errors give it (what to read with two or three starts), and the DR minus opposition's (--against) start by start: both read against the same
+both, with the standard error the runs' own block errors give it (what to read with two or three
+starts); and the DR minus opposition's (--against) start by start: both read against the same
 uncontrolled flow, so that flow's own fluctuation cancels from the difference (to first order).
 Written as JSON (--out) and printed as a markdown table.
 

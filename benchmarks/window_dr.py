@@ -38,38 +38,59 @@ def series(path):
         return f["timeseries/t"][:], f["timeseries/dpdx"][:]
 
 
-def window_dr(folder, case, window, offset=0.0):
+def read_runs(folder, case):
+    """(t0, dp/dx of noctrl, t, dp/dx of case) of one run folder."""
+    return (*series(os.path.join(folder, "stats_noctrl.h5")), *series(os.path.join(folder, f"stats_{case}.h5")))
+
+
+def window_dr(runs, window, offset=0.0, folder=""):
     """(DR over the window that starts offset t.u. after the first sample, whole-window DR, t0, t1 of that
-    window, samples in it) of one run folder; the window's DR against the non-actuated run over the same times."""
-    t0, p0 = series(os.path.join(folder, "stats_noctrl.h5"))
-    t, p = series(os.path.join(folder, f"stats_{case}.h5"))
+    window, samples in it) of one folder's read_runs; the window's DR against the non-actuated run over the
+    same times."""
+    t0, p0, t, p = runs
     eps = 1e-9 * max(1.0, window + offset)              # sample times are sums of float steps
     a, b = t[0] + offset - eps, t[0] + offset + window + eps
     w, w0 = (t > a) & (t <= b), (t0 > a) & (t0 <= b)
-    if offset == 0:
-        w, w0 = t <= b, t0 <= b
     if min(t[-1], t0[-1]) < b - 2 * eps:
         raise ValueError(f"{folder}: the runs are shorter than the window of {window} t.u."
                          + (f" started {offset} t.u. in" if offset else ""))
     if w.sum() != w0.sum() or not np.allclose(t[w], t0[w0]):
-        raise ValueError(f"{folder}: {case} and noctrl were not sampled at the same times")
+        raise ValueError(f"{folder}: the case and noctrl were not sampled at the same times")
     return (float(P.drag_reduction(p[w].mean(), p0[w0].mean())), float(P.drag_reduction(p.mean(), p0.mean())),
             float(t[w][0]), float(t[w][-1]), int(w.sum()))
 
 
-def block_dr(folder, case, cuts):
+def block_dr(runs, cuts, folder=""):
     """DR of each piece of the run cut at `cuts` (t.u. after its first sample) against the non-actuated
     run's whole-window mean: {"from-to": DR}."""
-    _, p0 = series(os.path.join(folder, "stats_noctrl.h5"))
-    t, p = series(os.path.join(folder, f"stats_{case}.h5"))
+    _, p0, t, p = runs
     edges = [0.0, *cuts, float("inf")]
     out = {}
     for a, b in zip(edges[:-1], edges[1:]):
         m = (t >= t[0] + a - 1e-9) & (t < t[0] + b - 1e-9)
         if not m.any():
-            raise ValueError(f"{folder}: no samples of {case} between {a:g} and {b:g} t.u.")
+            raise ValueError(f"{folder}: no samples between {a:g} and {b:g} t.u.")
         out[f"{a:g}-{b:g}" if np.isfinite(b) else f"{a:g}-end"] = float(P.drag_reduction(p[m].mean(), p0.mean()))
     return out
+
+
+def floats(flag, text):
+    """The comma-separated numbers of a flag, each > 0, in increasing order."""
+    try:
+        x = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+    if x != sorted(x) or any(not v > 0 for v in x):
+        raise ValueError(f"{flag} must be increasing and > 0, got {text}")
+    return x
+
+
+def one_start(folder, case, window, offsets, cuts):
+    runs = read_runs(folder, case)
+    return dict(folder=folder, **dict(zip(("dr_window", "dr_whole", "t_from", "t_to", "samples"),
+                                          window_dr(runs, window, folder=folder))),
+                dr_window_from={f"{o:g}": window_dr(runs, window, o, folder)[0] for o in offsets},
+                dr_blocks=block_dr(runs, cuts, folder) if cuts else {})
 
 
 def main(argv=None):
@@ -84,25 +105,10 @@ def main(argv=None):
                                                  "against the non-actuated run's whole window")
     a = ap.parse_args(argv)
     try:
-        try:
-            cuts = [float(x) for x in a.blocks.split(",") if x.strip()]
-        except ValueError:
-            raise ValueError(f"--blocks: expected comma-separated numbers, got {a.blocks!r}") from None
-        if cuts != sorted(cuts) or any(not c > 0 for c in cuts):
-            raise ValueError(f"--blocks must be increasing and > 0, got {a.blocks}")
+        cuts, offsets = floats("--blocks", a.blocks), floats("--offsets", a.offsets)
         if not a.window > 0:
             raise ValueError(f"--window must be > 0, got {a.window}")
-        try:
-            offsets = [float(x) for x in a.offsets.split(",") if x.strip()]
-        except ValueError:
-            raise ValueError(f"--offsets: expected comma-separated numbers, got {a.offsets!r}") from None
-        if any(not o > 0 for o in offsets):
-            raise ValueError(f"--offsets must be > 0, got {a.offsets}")
-        rows = [dict(folder=d, **dict(zip(("dr_window", "dr_whole", "t_from", "t_to", "samples"),
-                                          window_dr(d, a.case, a.window))),
-                     dr_window_from={f"{o:g}": window_dr(d, a.case, a.window, o)[0] for o in offsets},
-                     dr_blocks=block_dr(d, a.case, cuts) if cuts else {})
-                for d in a.folders]
+        rows = [one_start(d, a.case, a.window, offsets, cuts) for d in a.folders]
     except (OSError, ValueError, KeyError) as e:
         sys.exit(f"window_dr.py: error: {e}")
     pooled = {k: mean_se([r[k] for r in rows]) for k in ("dr_window", "dr_whole")}
