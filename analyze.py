@@ -1312,6 +1312,19 @@ def _profile_shear_excess(c):
     return cf_from_wall_shear(c.data["grid/zc"], c.data["profiles/U"], c.nu, u_b) / (2.0 * c.u_tau**2 / u_b**2) - 1.0
 
 
+def actuation_shares(ww):
+    """Shares of the wall actuation's variance, from snapshots ww (n, Ny, Nx), in its spanwise-uniform
+    streamwise waves (k_y = 0) and in the box-length one among them (k_y = 0, |k_x| = 1): the large-scale
+    pattern set by the box that the paper's Appendix A reports for the unregularised search."""
+    ww = np.asarray(ww, dtype=float)
+    ww = ww - ww.mean(axis=(-2, -1), keepdims=True)
+    E = (np.abs(np.fft.fft2(ww)) ** 2).sum(axis=0)   # (ky, kx), summed over the snapshots
+    tot = E.sum()
+    if not tot > 0:
+        return float("nan"), float("nan")
+    return float(E[0].sum() / tot), float((E[0, 1] + E[0, -1]) / tot)
+
+
 def tab_unreg(cases, es, cfg, w: Writer):
     sub = Path(cfg.unreg) if cfg.unreg else Path(cfg.run_dir) / "unreg"
     if not sub.is_dir():
@@ -1339,15 +1352,24 @@ def tab_unreg(cases, es, cfg, w: Writer):
         [cell("work on the fluid (-W_w)", r"work on the fluid ($-\mathcal{W}_w$)")]
         + [c_sci(-float(c.a("wall_power")), 1) for c, _ in runs],
         [cell("P_p", r"$\mathcal{P}_p$")] + [c_sci(float(c.a("pumping_power")), 2) for c, _ in runs],
-        [cell("momentum residual")] + [c_pct(float(c.a("momentum_residual"))) for c, _ in runs],
+        [cell("momentum residual")] + [c_pct(float(c.a("momentum_residual")), 2) for c, _ in runs],
         # the paper does not define its residual: the mean profile's wall shear against the momentum
         # balance (2 u_tau^2, from dp/dx) is the other reading, the one tab_fik_check gives
         [cell("mean-profile wall shear / balance - 1")] + [c_pct(_profile_shear_excess(c), 1) for c, _ in runs],
     ]
+    shares = [actuation_shares(c.data["snapshots/ww"]) if "snapshots/ww" in c.data else (float("nan"),) * 2
+              for c, _ in runs]
+    n_snap = sorted({int(np.shape(c.data["snapshots/ww"])[0]) for c, _ in runs if "snapshots/ww" in c.data})
+    rows += [
+        [cell("w_w variance in k_y = 0 waves", r"$w_w$ variance in $k_y=0$ waves")] + [c_pct(x[0]) for x in shares],
+        [cell("w_w variance in the box-length wave (k_y = 0, k_x = ±1)",
+              r"$w_w$ variance in the box-length wave ($k_y=0$, $k_x=\pm1$)")] + [c_pct(x[1]) for x in shares],
+    ]
+    snap = f"; the w_w shares from {' and '.join(map(str, n_snap))} wall snapshots" if n_snap else ""
     wtxt = " and ".join(f"{x:.0f}" for x in dict.fromkeys(win) if np.isfinite(x)) or "?"
     Table("tab_unreg", "tab:unreg",
           f"The selected candidate of each search, evaluated over {wtxt} time units on the same domain "
-          f"(regularised: {Path(cfg.run_dir) / 'stats_es.h5'}; unregularised: {cand}).",
+          f"(regularised: {Path(cfg.run_dir) / 'stats_es.h5'}; unregularised: {cand}{snap}).",
           ["", "regularised", "unregularised"], ["", "regularised", "unregularised"],
           ["quantity", "regularised", "unregularised"], rows,
           rf"The selected candidate of each search, evaluated over {wtxt} time units on the same domain. "
