@@ -27,12 +27,16 @@ table is also printed to stdout as Markdown; all files written atomically, temp 
     figures/spectra_2d       premultiplied 2-D spectra kx ky E of u' and w' in (lambda_x+, lambda_y+)
                              (each spectrum's title gives its plane: z/H and z+)
     figures/smooth_actions   distribution of the raw per-patch decisions of the learnt controllers
+    figures/actuation_xt     the wall actuation averaged over y against x and t, one panel per controlled
+                             case, and the share of its variance in the box-length wave against t
     tables/tab_dr            DR, u_tau, Re_tau_eff (the paper's table)
     tables/tab_dr_extended   + DR standard error, net saving, W_w, P_p, momentum residual, actuation
     tables/tab_decomp        FIK fractions viscous / buffer / log+ and the Renard-Deck turbulent fraction
     tables/tab_fik_check     C_f, its FIK and RD reconstructions, and the DR the FIK integral implies
     tables/tab_quadrant      quadrant contributions Q1..Q4 and <u'w'>+ at z_d
     tables/tab_policy        correlation of w_w with u' and w', and how much of each map w' alone explains
+    tables/tab_actuation     how much of the actuation is a pattern set by the box: its x and y averages,
+                             the box-length wave, its phase speed and how much of it stands still
     tables/tab_unreg         regularised vs unregularised search (only when both runs exist)
     tables/vs_paper          every number of the paper's tables (and ES curve) beside ours, with the difference
 
@@ -68,6 +72,9 @@ grey and labelled with its attr 'label'.
     a in [-1, 1] (gru_marl and es only); group attr mean.
   snapshots/ww, u, w (n_snap, Ny, Nx): wall actuation and detection-plane fluctuations
     (axis -2 = y spanwise, axis -1 = x streamwise).
+  actuation/t (n), y_mean (n, Nx), x_mean (n, Ny), var (n): the wall field of every actuation interval,
+    averaged over y and over x, and its variance over the wall (controlled cases; optional: without
+    it tab_actuation reads the snapshots and figures/actuation_xt is skipped).
 Optional:
   runs/NAME/es_log.jsonl: one JSON object per candidate with keys generation, index, fitness, dr,
     pen_t, pen_s, pen_0, pen_e, penalty, net_saving, wall_power, guard (bool), healthy (bool; a
@@ -1325,6 +1332,110 @@ def actuation_shares(ww):
     return float(E[0].sum() / tot), float((E[0, 1] + E[0, -1]) / tot)
 
 
+BOX_WAVE_MIN = 0.02   # below this share of the variance the box wave's phase is noise: no phase speed
+
+
+def actuation_scale(c):
+    """Measures of how much of case c's wall actuation is a pattern set by the box, from actuation/*
+    (every interval) or else from the wall snapshots (shares only); None without either.
+    Shares are of the wall field's variance, summed over the intervals: kx0 its x-average (k_x = 0), ky0 its
+    y-average (k_y = 0), box the box-length wave (k_y = 0, k_x = +-1), also over each half of the window.
+    The *_standing fractions are |time mean|^2 / time mean of |.|^2 (1: a fixed pattern; ~0: one that moves
+    or comes and goes); c_box is the box wave's phase speed (code units, U_b = 1; > 0 downstream), from a
+    line through its unwrapped phase, given only where box >= BOX_WAVE_MIN."""
+    lx = float(c.a("Lx", float("nan")))
+    if "actuation/y_mean" in c.data:
+        ym, xm = np.asarray(c.data["actuation/y_mean"], float), np.asarray(c.data["actuation/x_mean"], float)
+        var, t = np.asarray(c.data["actuation/var"], float), np.asarray(c.data["actuation/t"], float)
+        ym = ym - ym.mean(-1, keepdims=True)
+        xm = xm - xm.mean(-1, keepdims=True)
+        c1 = np.fft.fft(ym, axis=-1)[:, 1] / ym.shape[-1]
+        box_t = 2.0 * np.abs(c1) ** 2
+        source = f"{len(t)} intervals"
+        kx0 = (xm**2).mean(-1).sum() / var.sum()
+        kx0_st = float((xm.mean(0) ** 2).mean() / max((xm**2).mean(), 1e-300))
+        ky0 = (ym**2).mean(-1).sum() / var.sum()
+        box_st = float(np.abs(c1.mean()) ** 2 / max(np.mean(np.abs(c1) ** 2), 1e-300))
+        rms = float(np.sqrt(var.mean()))
+    elif "snapshots/ww" in c.data:
+        ww = np.asarray(c.data["snapshots/ww"], float)
+        ww = ww[None] if ww.ndim == 2 else ww
+        var = ww.var(axis=(-2, -1))
+        ym = ww.mean(-2) - ww.mean((-2, -1))[:, None]
+        box_t = 2.0 * np.abs(np.fft.fft(ym, axis=-1)[:, 1] / ym.shape[-1]) ** 2
+        ky0 = (ym**2).mean(-1).sum() / var.sum() if var.sum() > 0 else float("nan")
+        xm = ww.mean(-1) - ww.mean((-2, -1))[:, None]
+        kx0 = (xm**2).mean(-1).sum() / var.sum() if var.sum() > 0 else float("nan")
+        source, kx0_st, box_st, t = f"{len(var)} snapshots", float("nan"), float("nan"), None
+        rms = float(np.sqrt(var.mean()))
+    else:
+        return None
+    if not var.sum() > 0:
+        return None
+    h = len(var) // 2
+    share = lambda sl: float(box_t[sl].sum() / var[sl].sum()) if var[sl].sum() > 0 else float("nan")  # noqa: E731
+    box = share(slice(None))
+    c_box = float("nan")
+    if t is not None and box >= BOX_WAVE_MIN and len(t) > 2 and np.isfinite(lx):
+        slope = np.polyfit(t, np.unwrap(np.angle(c1)), 1)[0]
+        c_box = float(-slope / (2.0 * np.pi / lx))   # the mode exp(i k x) of cos(k (x - c t)) turns at -k c
+    return dict(source=source, rms=rms, kx0=float(kx0), kx0_standing=kx0_st, ky0=float(ky0), box=box,
+                box_first=share(slice(0, h)) if h else float("nan"), box_second=share(slice(h, None)),
+                c_box=c_box, box_standing=box_st, t=t, box_t=box_t / np.where(var > 0, var, np.nan))
+
+
+def tab_actuation(cases, cfg, w: Writer):
+    ok = [(c, m) for c in cases.values() if c.name != "noctrl" for m in [actuation_scale(c)] if m]
+    if not ok:
+        return "no actuation or snapshots/ww in a controlled case"
+    rows = [[_label_cell(c), cell(m["source"]), c_num(m["rms"], ".4f"),
+             c_pct(m["kx0"]), c_num(m["kx0_standing"], ".2f"), c_pct(m["ky0"]), c_pct(m["box"]), c_pct(m["box_first"]), c_pct(m["box_second"]),
+             c_num(m["c_box"], "+.2f"), c_num(m["box_standing"], ".2f")] for c, m in ok]
+    Table("tab_actuation", "tab:actuation",
+          "Whether the wall actuation locks into a pattern set by the box: its rms, the shares of its variance "
+          "in its average over x (k_x = 0) and over y (k_y = 0) and in the box-length wave (k_y = 0, k_x = +-1; "
+          "over the window and its two halves), the box wave's phase speed c/U_b (> 0 downstream; only where "
+          f"it holds >= {100 * BOX_WAVE_MIN:.0f} % of the variance) and the standing fractions |<f>_t|^2 / "
+          "<|f|^2>_t of the x-average and of the box wave (1: a fixed pattern). Phase speeds and standing "
+          "fractions need every interval (actuation/*); from snapshots only the shares are given.",
+          ["case", "from", "w_w rms", "x-average", "standing", "y-average", "box wave", "1st half", "2nd half",
+           "c/U_b", "standing"],
+          ["case", "from", r"$w_w$ rms", r"$k_x=0$", "standing", r"$k_y=0$", "box wave", r"1st half",
+           r"2nd half", r"$c/U_b$", "standing"],
+          ["case", "source", "rms", "kx0_share", "kx0_standing", "ky0_share", "box_share", "box_share_first",
+           "box_share_second", "c_box", "box_standing"], rows).write(w)
+
+
+def fig_actuation_xt(cases, cfg, w: Writer):
+    ok = [c for c in cases.values() if c.name != "noctrl" and "actuation/y_mean" in c.data]
+    if not ok:
+        return "no actuation group (evaluate.py records it for every interval)"
+    fig = plt.figure(figsize=(2.4 * len(ok) + 0.6, 5.6), constrained_layout=True)
+    gs = fig.add_gridspec(2, len(ok), height_ratios=(3.0, 1.2))
+    lim = max(np.percentile(np.abs(c.data["actuation/y_mean"]), 99.5) for c in ok) or 1.0
+    im = None
+    for i, c in enumerate(ok):
+        ax = fig.add_subplot(gs[0, i])
+        t = np.asarray(c.data["actuation/t"], float)
+        im = ax.imshow(np.asarray(c.data["actuation/y_mean"], float), origin="lower", aspect="auto",
+                       extent=(0, float(c.a("Lx", 1.0)), t[0], t[-1]), cmap="RdBu_r", vmin=-lim, vmax=lim,
+                       interpolation="nearest")
+        ax.set_title(c.label, fontsize=8, color=c.color)
+        ax.set_xlabel("$x/H$")
+        if i == 0:
+            ax.set_ylabel("$t$ (convective units)")
+    fig.colorbar(im, ax=fig.axes, orientation="vertical", shrink=0.6, label=r"$\langle w_w\rangle_y$ (code units)")
+    ax = fig.add_subplot(gs[1, :])
+    for c in ok:
+        m = actuation_scale(c)
+        ax.plot(m["t"], m["box_t"], color=c.color, ls=c.ls, lw=0.8, label=c.label)
+    ax.set_xlabel("$t$")
+    ax.set_ylabel("box-length wave\nshare of the variance", fontsize=7)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=6, frameon=False, ncol=len(ok))
+    w.figure(fig, "actuation_xt")
+
+
 def tab_unreg(cases, es, cfg, w: Writer):
     sub = Path(cfg.unreg) if cfg.unreg else Path(cfg.run_dir) / "unreg"
     if not sub.is_dir():
@@ -1439,10 +1550,12 @@ def main(argv=None) -> int:
             ("figure spectra", lambda: fig_spectra_1d(cases, cfg, w)),
             ("figure spectra_2d", lambda: fig_spectra_2d(cases, cfg, w)),
             ("figure smooth_actions", lambda: fig_smooth_actions(cases, cfg, w)),
+            ("figure actuation_xt", lambda: fig_actuation_xt(cases, cfg, w)),
             ("table tab_dr", lambda: tab_dr(cases, cfg, w) if cases else "no stats files"),
             ("table tab_decomp", lambda: tab_decomp(cases, cfg, w)),
             ("table tab_quadrant", lambda: tab_quadrant(cases, cfg, w)),
             ("table tab_policy", lambda: tab_policy(cases, cfg, w)),
+            ("table tab_actuation", lambda: tab_actuation(cases, cfg, w)),
             ("table tab_unreg", lambda: tab_unreg(cases, es, cfg, w)),
             ("table vs_paper", lambda: tab_vs_paper(cases, es, cfg, w))]
     for what, job in jobs:

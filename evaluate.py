@@ -65,7 +65,8 @@ profiles, every --stats-every solver steps. That number must be 1 or coprime wit
 controller that holds its wall field for 50 steps leaves the flow at the instant it senses unlike
 its time average (the GRU-MARL actor's <u'w'>+ at the plane is ~2x the time average there). What the
 controllers do with what they sense (policy map, correlations of w_w with u' and w', the actions, the
-snapshots) is sampled once per actuation, at the moment they sense (u', w') and set w_w (then held
+snapshots, and w_w's averages over y and over x with its variance, kept for every interval) is sampled once
+per actuation, at the moment they sense (u', w') and set w_w (then held
 for the interval); so are the quadrants of pdf/quadrant_sensed. Co-location: u' is sensed on x faces,
 w' and w_w at cell centres in x and y; for every joint statistic (PDF, quadrants, policy map,
 correlations) u' is averaged to the cell centre, u'_c = (u'_i + u'_{i-1})/2, as the solver's
@@ -329,8 +330,14 @@ class Accumulators:
             map_n=z(n_cases, nm * nm + 1), map_sum=z(n_cases, nm * nm + 1),
             act_hist=z(n_cases, nh), act_stats=z(n_cases, 3),   # (count, sum a, count |a| > 0.99)
             snaps=torch.zeros((n_cases, max(n_snap, 1), 3, ny, nx), dtype=snap_dtype, device=device),
+            # the wall field of every interval, averaged over y (a function of x) and over x (of y), and its
+            # variance: whether the actuation locks into a pattern set by the box (analyze's fig_actuation_xt)
+            act_x=torch.zeros((n_act, n_cases, nx), dtype=torch.float32, device=device),
+            act_y=torch.zeros((n_act, n_cases, ny), dtype=torch.float32, device=device),
+            act_var=z(n_act, n_cases),
         )
 
+    ACTUATION = ("act_x", "act_y", "act_var")   # per-interval records a checkpoint may predate
     TS_KEYS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "pumping_power", "cfl")
 
     def add_interval(self, it, rows, mask, log, stats):
@@ -385,11 +392,21 @@ class Accumulators:
                               (ok & (a0.abs() > 0.99)).double().sum((-2, -1))], 1)
             t["act_stats"].index_add_(0, rows, st)
 
+    def add_actuation(self, it, rows, ww):
+        """Interval it's wall field ww (B, Ny, Nx) of the batch slots: its y and x averages and its variance."""
+        q = ww.double()
+        self.t["act_x"][it].index_copy_(0, rows, q.mean(-2).float())
+        self.t["act_y"][it].index_copy_(0, rows, q.mean(-1).float())
+        self.t["act_var"][it].index_copy_(0, rows, (q - q.mean((-2, -1), keepdim=True)).square().mean((-2, -1)))
+
     def state_dict(self):
         return {k: v.detach().cpu() for k, v in self.t.items()}
 
     def load_state_dict(self, state):
         for k, v in self.t.items():
+            if k in self.ACTUATION and k not in state:
+                v.fill_(float("nan"))   # a checkpoint from before they were kept: no actuation/* for this run
+                continue
             if k not in state or state[k].shape != v.shape:
                 raise EvalError(f"checkpoint accumulator '{k}' missing or of the wrong shape")
             v.copy_(state[k].to(v.device, v.dtype))
@@ -467,7 +484,8 @@ def _bin2d(u, w, ru, rw, nb):
 def plane_results(acc: Accumulators, c: int, u_tau: float, nx: int, ny: int, lx: float, ly: float,
                   controlled: bool, learnt: bool):
     """Detection-plane datasets and group attrs of case c in the analyze.py schema."""
-    t = {k: v[c].detach().cpu().numpy() for k, v in acc.t.items() if k not in ("ts", "snaps")}
+    per_case = (k for k in acc.t if k not in ("ts", "snaps", *Accumulators.ACTUATION))   # not by interval
+    t = {k: acc.t[k][c].detach().cpu().numpy() for k in per_case}
     b = acc.bins
     m = dict(zip(Accumulators.MOMENTS, t["mom"]))
     n = m["n"]
@@ -762,6 +780,15 @@ def case_record(c, j, x, ref, acc, cfg, scfg, g, n_settle, T_act, u_tau_ref):
         data["snapshots/t"] = (n_settle + ks + 0.5) * T_act
         gattrs["snapshots"] = dict(note="ww: wall velocity held over the interval; u, w: the sensed "
                                         "fluctuations that produced it (u' on x faces)")
+    win = slice(n_settle, n_settle + c.n_win)
+    if c.kind != "zero" and bool(torch.isfinite(acc.t["act_var"][win, j]).all()):
+        data["actuation/t"] = data["timeseries/t"]
+        data["actuation/y_mean"] = acc.t["act_x"][win, j].double().cpu().numpy()
+        data["actuation/x_mean"] = acc.t["act_y"][win, j].double().cpu().numpy()
+        data["actuation/var"] = acc.t["act_var"][win, j].cpu().numpy()
+        gattrs["actuation"] = dict(note="the wall field w_w set at each interval's start: y_mean (n, Nx) its "
+                                        "average over y, x_mean (n, Ny) its average over x, var its variance "
+                                        "over the wall; t = interval midpoint")
     gattrs["timeseries"] = dict(note="means over each actuation interval; t = interval midpoint")
     gattrs["profiles"] = dict(samples=pn, every_steps=cfg.stats_every)
     attrs = dict(case=c.name, label=c.label, nu=scfg.nu, re_b=scfg.re_b, Lx=scfg.lx, Ly=scfg.ly,
@@ -1123,6 +1150,7 @@ def actuate(su: Setup, st: State):
     mask = st.win[st.it, st.rows_t] & st.alive
     st.acc.add_interval(st.it, st.rows_t, mask, log, flow.stats)
     st.acc.add_plane(st.rows_t, mask, u_d, w_d, ww0, a)
+    st.acc.add_actuation(st.it, st.rows_t, ww0)
     for j, k in st.snap_at.get(st.it, []):
         if j in rows:
             b = rows.index(j)

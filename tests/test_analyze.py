@@ -22,9 +22,9 @@ import warm_runs  # noqa: E402
 RE_B = 2870.0
 NU = 1.0 / RE_B
 FIGURES = ["escurve", "fik", "stresses_uu", "stresses_uw", "aniso", "policymap", "structure",
-           "quadrant", "spectra_uu", "spectra_ww", "spectra_2d", "smooth_actions"]
+           "quadrant", "spectra_uu", "spectra_ww", "spectra_2d", "smooth_actions", "actuation_xt"]
 TABLES = ["tab_dr", "tab_dr_extended", "tab_decomp", "tab_fik_check", "tab_quadrant", "tab_policy",
-          "tab_unreg", "vs_paper"]
+          "tab_actuation", "tab_unreg", "vs_paper"]
 
 
 def grid(nz=64):
@@ -300,6 +300,22 @@ def test_vs_paper_sets_every_paper_number_beside_ours(full):
     assert float(e["ours"]) == pytest.approx(-float(ext["es"]["wall_power"]), rel=1e-9)
 
 
+def test_tab_actuation_finds_the_box_wave_its_speed_and_whether_it_stands(full):
+    """The synthetic ES actuation holds 10 % of its variance in a box-length wave travelling at 0.6 U_b, the
+    GRU-MARL one 50 % in a standing one; opposition has only its snapshots (shares, no speed)."""
+    folder, _ = full
+    rows = {r["case"]: r for r in read_csv(folder / "tables" / "tab_actuation.csv")}
+    es, gru, opp = rows["es"], rows["gru_marl"], rows["opposition"]
+    assert float(es["box_share"]) == pytest.approx(0.1, rel=1e-9)
+    assert float(es["c_box"]) == pytest.approx(0.6, rel=1e-9) and float(es["box_standing"]) < 0.05
+    assert float(gru["box_share"]) == pytest.approx(0.5, rel=1e-9)
+    assert float(gru["c_box"]) == pytest.approx(0.0, abs=1e-9) and float(gru["box_standing"]) == pytest.approx(1.0)
+    assert float(gru["kx0_share"]) == pytest.approx(0.3**2 / 2, rel=1e-9)
+    assert float(gru["kx0_standing"]) == pytest.approx(1.0)
+    assert opp["source"].endswith("snapshots") and opp["c_box"] == "" and float(opp["box_share"]) >= 0
+    assert "noctrl" not in rows
+
+
 def test_tab_unreg_sets_both_searches_side_by_side(full):
     """tab_unreg.csv: each search's selected candidate with its own DR, net saving, W_w and the work its
     wall does on the fluid (-W_w: what the paper's tab:unreg reports as W_w)."""
@@ -322,7 +338,8 @@ def test_tab_unreg_sets_both_searches_side_by_side(full):
     with h5py.File(folder / "unreg" / "stats_es.h5", "r") as f:
         ky0, box = an.actuation_shares(f["snapshots/ww"][()])
     assert float(rows["w_w variance in k_y = 0 waves"]["unregularised"]) == pytest.approx(ky0)
-    assert float(rows["w_w variance in the box-length wave (k_y = 0, k_x = ±1)"]["unregularised"]) == pytest.approx(box)
+    box_row = rows["w_w variance in the box-length wave (k_y = 0, k_x = ±1)"]
+    assert float(box_row["unregularised"]) == pytest.approx(box)
     assert 0 <= box <= ky0 <= 1
 
 

@@ -24,8 +24,9 @@ GRID = dict(lx=2.67, ly=0.8, nx=16, ny=16, nz=16, gr=1.5, re_b=2870.0, det_index
 STEPS = 10
 T_ACT = STEPS * 0.0085
 FIGURES = ["escurve", "fik", "stresses_uu", "stresses_uw", "aniso", "policymap", "structure", "quadrant",
-           "spectra_uu", "spectra_ww", "spectra_2d", "smooth_actions"]
-TABLES = ["tab_dr", "tab_dr_extended", "tab_decomp", "tab_fik_check", "tab_quadrant", "tab_policy"]
+           "spectra_uu", "spectra_ww", "spectra_2d", "smooth_actions", "actuation_xt"]
+TABLES = ["tab_dr", "tab_dr_extended", "tab_decomp", "tab_fik_check", "tab_quadrant", "tab_policy",
+          "tab_actuation"]
 
 
 @pytest.fixture(scope="module")
@@ -290,6 +291,15 @@ def test_end_to_end_then_analyze(inputs, run_dir, tmp_path):
         assert f.attrs["n_samples"] == 3 and f["timeseries/dpdx"].shape == (3,)
         assert f["profiles/uw"].shape == (16,) and f["grid/zf"].shape == (17,)
         assert f["snapshots/ww"].shape == (2, 16, 16) and f["actions/hist_counts"][()].sum() == 3 * 16
+        # every interval's wall field, averaged over y and over x: at the snapshot intervals it is the snapshot's
+        ym, xm, var = f["actuation/y_mean"][()], f["actuation/x_mean"][()], f["actuation/var"][()]
+        assert ym.shape == (3, 16) and xm.shape == (3, 16) and var.shape == (3,)
+        assert np.array_equal(f["actuation/t"][()], f["timeseries/t"][()])
+        snap, ts = f["snapshots/ww"][()], f["snapshots/t"][()]
+        for k, t in enumerate(ts):
+            i = int(np.argmin(np.abs(f["actuation/t"][()] - t)))
+            assert np.allclose(ym[i], snap[k].mean(0), atol=1e-7) and np.allclose(xm[i], snap[k].mean(1), atol=1e-7)
+            assert var[i] == pytest.approx(snap[k].var(), rel=1e-9) and var[i] > 0
         assert f.attrs["dr"] == pytest.approx(s["cases"]["es"]["dr"], rel=1e-15)
     with h5py.File(run_dir / "stats_noctrl.h5") as f:
         assert "policy_map" not in f and "actions" not in f
@@ -300,7 +310,9 @@ def test_end_to_end_then_analyze(inputs, run_dir, tmp_path):
         counts = joint * n_in * (ue[1] - ue[0]) * (we[1] - we[0])
         assert np.allclose(counts, np.round(counts), atol=1e-6) and counts.sum() == pytest.approx(n_in)
     with h5py.File(run_dir / "stats_opposition.h5") as f:
-        assert "policy_map" in f and "actions" not in f
+        assert "policy_map" in f and "actions" not in f and f["actuation/var"][()].min() > 0
+    with h5py.File(run_dir / "stats_noctrl.h5") as f:
+        assert "actuation" not in f
     # analyze.py consumes the folder; --strict raises on any figure or table it cannot make
     out = tmp_path / "analysis"
     assert an.main([str(run_dir), "--out", str(out), "--formats", "png", "--strict"]) == 0
@@ -465,6 +477,21 @@ def test_resume_reads_a_checkpoint_made_before_the_flags_were_renamed(inputs, tm
     assert E.main([*run_flags(out), "--resume", "--no-progress"]) == 0
     s = summary(out)
     assert s["preset"] == "demo" and s["det_index"] == 10 and s["config"]["steps_per_actuation"] == STEPS
+
+
+def test_resume_from_a_checkpoint_without_the_actuation_record(inputs, tmp_path):
+    """A checkpoint made before the per-interval actuation record resumes; that run writes no actuation/*
+    (its earlier intervals are unknown) and everything else as before."""
+    out = tmp_path / "noact"
+    assert E.main(argv(inputs, out, "--cases", "noctrl,opposition", "--stop-after", "2")) == 0
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    for k in E.Accumulators.ACTUATION:
+        del ck["acc"][k]
+    torch.save(ck, out / "checkpoint.pt")
+    assert E.main([*run_flags(out), "--resume", "--no-progress"]) == 0
+    assert summary(out)["cases"]["opposition"]["status"] == "ok"
+    with h5py.File(out / "stats_opposition.h5") as f:
+        assert "actuation" not in f and "policy_map" in f
 
 
 def test_help_documents_every_flag():
