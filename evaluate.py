@@ -442,13 +442,29 @@ def flow_plane_sums(u_d, w_d, bins):
     return dict(pmom=pmom, quad=quad, quad_n=quad_n, spec=F.real**2 + F.imag**2, pdf=pdf.view(B, -1))
 
 
-def phase_averaged(folder) -> bool:
-    """Whether every stats_<case>.h5 of an evaluation folder averaged its plane statistics over the
-    actuation hold (written since pdf/quadrant_sensed exists); False for a folder without any."""
+def _every_stats_file_has(folder, key, controlled_only=False) -> bool:
+    """Whether every stats_<case>.h5 of an evaluation folder (of a controlled case only, if asked) holds
+    dataset key; False for a folder without any."""
     import glob
     import h5py
-    files = glob.glob(os.path.join(folder, "stats_*.h5"))
-    return bool(files) and all("pdf/quadrant_sensed" in h5py.File(f, "r") for f in files)
+    files = [f for f in glob.glob(os.path.join(folder, "stats_*.h5"))
+             if not (controlled_only and os.path.basename(f) == "stats_noctrl.h5")]
+
+    def has(f):
+        with h5py.File(f, "r") as h:
+            return key in h
+    return bool(files) and all(map(has, files))
+
+
+def phase_averaged(folder) -> bool:
+    """Whether every stats file of an evaluation folder averaged its plane statistics over the actuation
+    hold (written since pdf/quadrant_sensed exists)."""
+    return _every_stats_file_has(folder, "pdf/quadrant_sensed")
+
+
+def actuation_recorded(folder) -> bool:
+    """Whether every controlled case of an evaluation folder kept every interval's wall field (actuation/*)."""
+    return _every_stats_file_has(folder, "actuation/var", controlled_only=True)
 
 
 class PlaneStatistics(S.Statistics):

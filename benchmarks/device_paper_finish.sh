@@ -2,7 +2,10 @@
 # The rest of the paper-domain reproduction on one GPU machine, as calls of one and the same command: the
 # refinement's generations up to 8 (device_es_paper.sh), then the four-case evaluation from the same field in
 # two parts, each a run of its own that fits one call even on a fresh machine (field ~190 s + part, estimated
-# EVAL_EST=300 s: es = noctrl, opposition, es; gru = noctrl, gru_marl; benchmarks/merge_eval.py joins them),
+# EVAL_EST=300 s: es = noctrl, opposition, es; gru = noctrl, gru_marl and, once Appendix A's search is done,
+# its candidate es_unreg over 500 t.u. too (EVAL_GRU_EST=330 s; UNREG500=0 leaves it out);
+# benchmarks/merge_eval.py joins them; a kept part runs again if its stats predate the phase-averaged plane
+# statistics or the per-interval actuation record, ACTUATION=0 accepts the latter),
 # then (UNREG=0 skips it) Appendix A's search on the bare net saving (RUN=es_unreg, kept in
 # results/paper/es_unreg) and, once its 8 generations are done, tab:unreg's evaluation of both searches'
 # deployed candidates over the same 100 t.u. from one field (EVAL_UNREG_EST=150 s; kept in
@@ -109,6 +112,16 @@ part_done() {   # finished on this machine (its files came back with that call),
   # them over the actuation hold: no pdf/quadrant_sensed) runs again
   python -c "import os, sys, evaluate as E; sys.exit(0 if E.phase_averaged(os.path.dirname(sys.argv[1])) else 1)" "$s" \
     || { echo "evaluation part $1 predates the phase-averaged plane statistics: it runs again"; return 1; }
+  # likewise a part without every interval's wall field (actuation/*: is the actuation a wave set by the box?)
+  if [ "${ACTUATION:-1}" = 1 ]; then
+    python -c "import os, sys, evaluate as E; sys.exit(0 if E.actuation_recorded(os.path.dirname(sys.argv[1])) else 1)" "$s" \
+      || { echo "evaluation part $1 predates the per-interval actuation record: it runs again"; return 1; }
+  fi
+  # part gru also runs the unregularised search's candidate over 500 t.u. when its policy is there
+  if [ "$1" = gru ] && [ -n "$UNREG_POL" ]; then
+    python -c "import json, sys; sys.exit(0 if 'es_unreg' in json.load(open(sys.argv[1]))['cases'] else 1)" "$s" \
+      || { echo "evaluation part gru has no es_unreg case: it runs again"; return 1; }
+  fi
   [ "$1" = es ] || return 0
   ran=$(ran_weights "$s" es)
   { [ -z "$ran" ] || [ "$ran" = "$W" ]; } && return 0
@@ -118,7 +131,10 @@ evaluate_parts() {   # part es, then part gru, each started only when its estima
   POL=runs/$RUN/policy_deployed.pt; [ -f "$POL" ] || POL=$KEEP/policy_deployed.pt
   # the controller, whatever metadata its file holds: part_done compares it with what a kept part es ran
   W=$(weights "$POL")
-  local part need LEFT CASES F
+  # Appendix A's candidate beside GRU-MARL over 500 t.u. (UNREG500=0 leaves it out)
+  UNREG_POL=""; [ "${UNREG500:-1}" = 1 ] && [ -f results/paper/es_unreg/policy_deployed.pt ] \
+    && [ "$(gens_done results/paper/es_unreg/es_state.pt)" -ge "$MAX_GENS" ] && UNREG_POL=results/paper/es_unreg/policy_deployed.pt
+  local part need LEFT CASES F PX
   for part in es gru; do
     part_done $part && continue
     # evaluate.py resumes only with the very policy file it started with (its sha256)
@@ -126,17 +142,20 @@ evaluate_parts() {   # part es, then part gru, each started only when its estima
        && [ "$(cat runs/eval_es.policy_sha 2>/dev/null)" != "$(sha256sum < "$POL")" ]; then
       echo "the cut part es ran another file than $POL: it starts again"; rm -rf runs/eval_es
     fi
-    need=${EVAL_EST:-300}; [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
+    need=${EVAL_EST:-300}; [ "$part" = gru ] && [ -n "$UNREG_POL" ] && need=${EVAL_GRU_EST:-330}
+    [ -f runs/fields/paper_field.h5 ] || need=$(( need + ${FIELD_EST:-200} ))
     [ -f "runs/eval_$part/checkpoint.pt" ] && need=60   # resumes on this machine
     LEFT=$(( DEADLINE - $(date +%s) ))
     if [ "$LEFT" -lt "$need" ]; then echo "evaluation part $part needs ~$need s, $LEFT s left: the next call runs it"; exit 0; fi
+    PX=""
     case $part in es) CASES=noctrl,opposition,es ;; gru) CASES=noctrl,gru_marl ;; esac
+    [ "$part" = gru ] && [ -n "$UNREG_POL" ] && CASES=$CASES,es_unreg && PX="--policy es_unreg=$UNREG_POL"
     F=""; [ -f "runs/eval_$part/checkpoint.pt" ] || F=--overwrite   # a part that never checkpointed starts afresh
     [ -n "$F" ] && [ "$part" = es ] && sha256sum < "$POL" > runs/eval_es.policy_sha
     echo "evaluation part $part ($CASES; $LEFT s left)"
     rm -rf "runs/part_out/$part" && mkdir -p "runs/part_out/$part"
     ES_POLICY=$POL GRU_MARL=${GRU_MARL:-policies/gru_marl_mfu.pt} CASES=$CASES RUN=eval_$part R=runs/part_out/$part \
-      OUT=$OUT DEADLINE=$DEADLINE EXTRA="$F ${EVAL_EXTRA:-}" bash benchmarks/device_eval_full.sh
+      OUT=$OUT DEADLINE=$DEADLINE EXTRA="$F $PX ${EVAL_EXTRA:-}" bash benchmarks/device_eval_full.sh
     tar czf "$OUT/eval_$part.tgz" -C "runs/part_out/$part" .
     grep -q "^wrote" "runs/part_out/$part/eval_full.log" 2>/dev/null || exit 0   # cut: it resumes in the next call
   done

@@ -49,11 +49,35 @@ fi
 if [ -f "$SRC/compile_cache.bin.gz" ] && gzip -t "$SRC/compile_cache.bin.gz"; then   # not committed: carried
   mkdir -p runs && install -m 644 "$SRC/compile_cache.bin.gz" runs/compile_cache.bin.gz && echo "compile cache: runs/compile_cache.bin.gz"
 fi
+field_of() {   # the initial field's sha256 an evaluation summary names ('' without one)
+  [ -f "$1" ] || return 0
+  python -c "import json, sys; print(json.load(open(sys.argv[1])).get('init_sha256') or '')" "$1"
+}
+archive_merged() {   # the merged record of the field $1 (sha256) into $EV/field_<8 hex>/, before new parts replace it
+  local A=$EV/field_${1:0:8}
+  [ -d "$A" ] && return 0
+  mkdir -p "$A/tables"
+  for f in summary.json tab_dr.md merge.log paper_field.json window_offsets_es.json window_offsets_gru.json; do
+    [ -f "$EV/$f" ] && cp "$EV/$f" "$A/"
+  done
+  [ -f "$PARTS/es/window_vs_whole.json" ] && cp "$PARTS/es/window_vs_whole.json" "$A/"
+  cp "$EV"/tables/*.md "$EV"/tables/*.csv "$A/tables/" 2>/dev/null || true
+  printf '%s\n' "# The four-case evaluation from field \`${1:0:8}…\`" "" \
+    "The merged record of the paper-domain evaluation from this field, kept when the evaluation ran again from" \
+    "another one: \`summary.json\`, \`tab_dr.md\`, \`merge.log\` and \`tables/\` as \`../\` had them. The stats files" \
+    "behind them are in the git history of \`../parts/\`." > "$A/README.md"
+  rm -f "$EV"/window_offsets_*.json   # they read that field's runs
+  echo "archived: the merged record of field ${1:0:8} in $A"
+  return 0
+}
 for part in es gru; do   # a part of the evaluation: its log always, its files once it is complete
   [ -f "$SRC/eval_$part.tgz" ] || continue
   T=$(mktemp -d); tar xzf "$SRC/eval_$part.tgz" -C "$T"; P=$PARTS/$part; mkdir -p "$P"
   [ -f "$T/eval_full.log" ] && tr '\r' '\n' < "$T/eval_full.log" | grep -v -E "it/s|s/it|act/s" | grep -v '^\s*$' >> "$P/eval.log"
   if [ -f "$T/summary.json" ]; then
+    old=$(field_of "$EV/summary.json"); new=$(field_of "$T/summary.json")
+    if [ -n "$old" ] && [ "$old" != "$new" ]; then archive_merged "$old"; fi
+    rm -f "$P"/stats_*.h5   # a part may hold other cases than before
     install -m 644 "$T/summary.json" "$T/tab_dr.md" "$T"/stats_*.h5 "$P/"
     [ -f "$T/paper_field.json" ] && install -m 644 "$T/paper_field.json" "$P/"
     echo "kept: evaluation part $part in $P"
@@ -71,6 +95,9 @@ for part in es gru; do [ -f "$PARTS/$part/summary.json" ] || exit 0; done
 # a part re-run since evaluate.py did so waits for the other before they are merged
 python -c "import sys, evaluate as E; sys.exit(E.phase_averaged(sys.argv[1]) != E.phase_averaged(sys.argv[2]))" \
   "$PARTS/es" "$PARTS/gru" || { echo "merge waits: one part predates the phase-averaged plane statistics and runs again"; exit 0; }
+# and both must have the per-interval actuation record, or neither (a part re-run for it waits for the other)
+python -c "import sys, evaluate as E; sys.exit(E.actuation_recorded(sys.argv[1]) != E.actuation_recorded(sys.argv[2]))" \
+  "$PARTS/es" "$PARTS/gru" || { echo "merge waits: one part predates the per-interval actuation record and runs again"; exit 0; }
 # parts from two machines may start from fields made again (statistically the same): merged, and said so
 python benchmarks/merge_eval.py "$PARTS/es" "$PARTS/gru" --out "$RUNDIR" --allow-other-fields > "$EV/merge.log" 2>&1 \
   || { echo "merge_eval.py failed: $EV/merge.log" >&2; exit 1; }
@@ -78,6 +105,15 @@ install -m 644 "$RUNDIR/summary.json" "$RUNDIR/tab_dr.md" "$EV/"
 for f in es_log.jsonl es_summary.json; do   # analyze.py's refinement curve
   [ -f "$KEEP/$f" ] && install -m 644 "$KEEP/$f" "$RUNDIR/"
 done
-python analyze.py "$RUNDIR" --formats png > "$EV/analyze.log" 2>&1 || { echo "analyze.py failed: $EV/analyze.log" >&2; exit 1; }
+# the paper's four flows; Appendix A's candidate, when part gru ran it, in its own folder
+python analyze.py "$RUNDIR" --cases noctrl,opposition,gru_marl,es --formats png > "$EV/analyze.log" 2>&1 \
+  || { echo "analyze.py failed: $EV/analyze.log" >&2; exit 1; }
 rm -rf "$EV/figures" "$EV/tables" && cp -r "$RUNDIR/figures" "$RUNDIR/tables" "$EV/"
+if [ -f "$RUNDIR/stats_es_unreg.h5" ]; then
+  U5=$EV/unreg500; rm -rf "$U5" && mkdir -p "$U5"
+  python analyze.py "$RUNDIR" --cases noctrl,es,es_unreg --formats png --out "$RUNDIR/an_unreg500" > "$U5/analyze.log" 2>&1 \
+    && cp "$RUNDIR"/an_unreg500/tables/tab_dr*.* "$RUNDIR"/an_unreg500/tables/tab_actuation.* "$U5/" \
+    && cp "$RUNDIR"/an_unreg500/figures/actuation_xt.png "$U5/" 2>/dev/null
+  echo "kept: Appendix A's candidate over 500 t.u. beside the deployed ES one in $U5"
+fi
 echo "kept: $EV (summary.json and tab_dr.md of the merged parts, merge.log, figures/, tables/); analyze.py's input in $RUNDIR"

@@ -167,6 +167,7 @@ def test_plane_statistics_sample_every_phase_of_the_hold(inputs, tmp_path):
     assert q.sum() == pytest.approx(a["uw_plus"], rel=1e-12) and qs.sum() == pytest.approx(a["uw_plus_sensed"], rel=1e-12)
     assert abs(a["uw_plus"] - a["uw_plus_sensed"]) > 1e-3 * abs(a["uw_plus"])    # not the same samples
     assert E.phase_averaged(out) and not E.phase_averaged(tmp_path / "none")  # what the device scripts ask
+    assert E.actuation_recorded(out) and not E.actuation_recorded(tmp_path / "none")
 
 
 def test_spectra_satisfy_parseval():
