@@ -332,12 +332,12 @@ class Accumulators:
             snaps=torch.zeros((n_cases, max(n_snap, 1), 3, ny, nx), dtype=snap_dtype, device=device),
             # the wall field of every interval, averaged over y (a function of x) and over x (of y), and its
             # variance: whether the actuation locks into a pattern set by the box (analyze's fig_actuation_xt)
-            act_x=torch.zeros((n_act, n_cases, nx), dtype=torch.float32, device=device),
-            act_y=torch.zeros((n_act, n_cases, ny), dtype=torch.float32, device=device),
+            act_ymean=torch.zeros((n_act, n_cases, nx), dtype=torch.float32, device=device),
+            act_xmean=torch.zeros((n_act, n_cases, ny), dtype=torch.float32, device=device),
             act_var=z(n_act, n_cases),
         )
 
-    ACTUATION = ("act_x", "act_y", "act_var")   # per-interval records a checkpoint may predate
+    ACTUATION = ("act_ymean", "act_xmean", "act_var")   # per-interval records a checkpoint may predate
     TS_KEYS = ("dpdx", "tau_w", "wall_power", "ke_flux", "u_bulk", "pumping_power", "cfl")
 
     def add_interval(self, it, rows, mask, log, stats):
@@ -395,8 +395,8 @@ class Accumulators:
     def add_actuation(self, it, rows, ww):
         """Interval it's wall field ww (B, Ny, Nx) of the batch slots: its y and x averages and its variance."""
         q = ww.double()
-        self.t["act_x"][it].index_copy_(0, rows, q.mean(-2).float())
-        self.t["act_y"][it].index_copy_(0, rows, q.mean(-1).float())
+        self.t["act_ymean"][it].index_copy_(0, rows, q.mean(-2).float())
+        self.t["act_xmean"][it].index_copy_(0, rows, q.mean(-1).float())
         self.t["act_var"][it].index_copy_(0, rows, (q - q.mean((-2, -1), keepdim=True)).square().mean((-2, -1)))
 
     def state_dict(self):
@@ -799,8 +799,8 @@ def case_record(c, j, x, ref, acc, cfg, scfg, g, n_settle, T_act, u_tau_ref):
     win = slice(n_settle, n_settle + c.n_win)
     if c.kind != "zero" and bool(torch.isfinite(acc.t["act_var"][win, j]).all()):
         data["actuation/t"] = data["timeseries/t"]
-        data["actuation/y_mean"] = acc.t["act_x"][win, j].double().cpu().numpy()
-        data["actuation/x_mean"] = acc.t["act_y"][win, j].double().cpu().numpy()
+        data["actuation/y_mean"] = acc.t["act_ymean"][win, j].double().cpu().numpy()
+        data["actuation/x_mean"] = acc.t["act_xmean"][win, j].double().cpu().numpy()
         data["actuation/var"] = acc.t["act_var"][win, j].cpu().numpy()
         gattrs["actuation"] = dict(note="the wall field w_w set at each interval's start: y_mean (n, Nx) its "
                                         "average over y, x_mean (n, Ny) its average over x, var its variance "
