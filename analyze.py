@@ -1335,53 +1335,67 @@ def actuation_shares(ww):
 BOX_WAVE_MIN = 0.02   # below this share of the variance the box wave's phase is noise: no phase speed
 
 
+def _lag1(f):
+    """Lag-1 correlation over the intervals of a pattern series f (n, N) about its plane mean: +1 a pattern
+    that persists, -1 one that changes sign every interval."""
+    f = f - f.mean(-1, keepdims=True)
+    a, b = f[1:], f[:-1]
+    den = np.sqrt((a**2).sum() * (b**2).sum())
+    return float((a * b).sum() / den) if len(f) > 1 and den > 0 else float("nan")
+
+
 def actuation_scale(c):
     """Measures of how much of case c's wall actuation is a pattern set by the box, from actuation/*
     (every interval) or else from the wall snapshots (shares only); None without either.
     Shares are of the wall field's variance, summed over the intervals: kx0 its x-average (k_x = 0), ky0 its
     y-average (k_y = 0), box the box-length wave (k_y = 0, k_x = +-1), also over each half of the window.
-    The *_standing fractions are |time mean|^2 / time mean of |.|^2 (1: a fixed pattern; ~0: one that moves
-    or comes and goes); c_box is the box wave's phase speed (code units, U_b = 1; > 0 downstream), from a
-    line through its unwrapped phase, given only where box >= BOX_WAVE_MIN."""
-    lx = float(c.a("Lx", float("nan")))
+    r1_kx0, r1_ky0: lag-1 correlations of the x- and y-averages over the intervals (-1: the pattern flips sign
+    every interval). box_step: the box wave's median phase step per interval (rad, in (-pi, pi]). The
+    *_standing fractions are |time mean|^2 / time mean of |.|^2 (1: a fixed pattern; ~0: one that moves,
+    flips or comes and goes). box_flips: |box_step| > pi/2, the wave changes sign from one interval to the
+    next (the wall field is held over each interval, so that is what the wall does, not an alias). c_box:
+    the speed (code units, U_b = 1; > 0 downstream) of the wave, or where it flips of its envelope
+    (-1)^n w_w, from a line through the unwrapped phase; given only where box >= BOX_WAVE_MIN."""
+    nan = float("nan")
+    lx = float(c.a("Lx", nan))
+    t = None
     if "actuation/y_mean" in c.data:
         ym, xm = np.asarray(c.data["actuation/y_mean"], float), np.asarray(c.data["actuation/x_mean"], float)
         var, t = np.asarray(c.data["actuation/var"], float), np.asarray(c.data["actuation/t"], float)
-        ym = ym - ym.mean(-1, keepdims=True)
-        xm = xm - xm.mean(-1, keepdims=True)
-        c1 = np.fft.fft(ym, axis=-1)[:, 1] / ym.shape[-1]
-        box_t = 2.0 * np.abs(c1) ** 2
         source = f"{len(t)} intervals"
-        kx0 = (xm**2).mean(-1).sum() / var.sum()
-        kx0_st = float((xm.mean(0) ** 2).mean() / max((xm**2).mean(), 1e-300))
-        ky0 = (ym**2).mean(-1).sum() / var.sum()
-        box_st = float(np.abs(c1.mean()) ** 2 / max(np.mean(np.abs(c1) ** 2), 1e-300))
-        rms = float(np.sqrt(var.mean()))
     elif "snapshots/ww" in c.data:
         ww = np.asarray(c.data["snapshots/ww"], float)
         ww = ww[None] if ww.ndim == 2 else ww
-        var = ww.var(axis=(-2, -1))
-        ym = ww.mean(-2) - ww.mean((-2, -1))[:, None]
-        box_t = 2.0 * np.abs(np.fft.fft(ym, axis=-1)[:, 1] / ym.shape[-1]) ** 2
-        ky0 = (ym**2).mean(-1).sum() / var.sum() if var.sum() > 0 else float("nan")
-        xm = ww.mean(-1) - ww.mean((-2, -1))[:, None]
-        kx0 = (xm**2).mean(-1).sum() / var.sum() if var.sum() > 0 else float("nan")
-        source, kx0_st, box_st, t = f"{len(var)} snapshots", float("nan"), float("nan"), None
-        rms = float(np.sqrt(var.mean()))
+        ym, xm, var = ww.mean(-2), ww.mean(-1), ww.var(axis=(-2, -1))
+        source = f"{len(var)} snapshots"
     else:
         return None
     if not var.sum() > 0:
         return None
+    ym = ym - ym.mean(-1, keepdims=True)
+    xm = xm - xm.mean(-1, keepdims=True)
+    c1 = np.fft.fft(ym, axis=-1)[:, 1] / ym.shape[-1]
+    box_t = 2.0 * np.abs(c1) ** 2
     h = len(var) // 2
-    share = lambda sl: float(box_t[sl].sum() / var[sl].sum()) if var[sl].sum() > 0 else float("nan")  # noqa: E731
-    box = share(slice(None))
-    c_box = float("nan")
-    if t is not None and box >= BOX_WAVE_MIN and len(t) > 2 and np.isfinite(lx):
-        slope = np.polyfit(t, np.unwrap(np.angle(c1)), 1)[0]
-        c_box = float(-slope / (2.0 * np.pi / lx))   # the mode exp(i k x) of cos(k (x - c t)) turns at -k c
-    return dict(source=source, rms=rms, kx0=float(kx0), kx0_standing=kx0_st, ky0=float(ky0), box=box,
-                box_first=share(slice(0, h)) if h else float("nan"), box_second=share(slice(h, None)),
-                c_box=c_box, box_standing=box_st, t=t, box_t=box_t / np.where(var > 0, var, np.nan))
+    share = lambda sl: float(box_t[sl].sum() / var[sl].sum()) if var[sl].sum() > 0 else nan  # noqa: E731
+    m = dict(source=source, rms=float(np.sqrt(var.mean())), kx0=float((xm**2).mean(-1).sum() / var.sum()),
+             ky0=float((ym**2).mean(-1).sum() / var.sum()), box=share(slice(None)),
+             box_first=share(slice(0, h)) if h else nan, box_second=share(slice(h, None)),
+             r1_kx0=nan, r1_ky0=nan, box_step=nan, box_flips=None, c_box=nan, kx0_standing=nan, box_standing=nan,
+             t=t, box_t=box_t / np.where(var > 0, var, np.nan))
+    if t is None:   # snapshots far apart: shares only
+        return m
+    m.update(r1_kx0=_lag1(xm), r1_ky0=_lag1(ym),
+             kx0_standing=float((xm.mean(0) ** 2).mean() / max((xm**2).mean(), 1e-300)),
+             box_standing=float(np.abs(c1.mean()) ** 2 / max(np.mean(np.abs(c1) ** 2), 1e-300)))
+    if len(t) > 2:
+        m["box_step"] = float(np.median(np.angle(c1[1:] * np.conj(c1[:-1]))))
+        m["box_flips"] = bool(abs(m["box_step"]) > np.pi / 2)
+        if m["box"] >= BOX_WAVE_MIN and np.isfinite(lx):
+            env = c1 * (-1.0) ** np.arange(len(c1)) if m["box_flips"] else c1
+            slope = np.polyfit(t, np.unwrap(np.angle(env)), 1)[0]
+            m["c_box"] = float(-slope / (2.0 * np.pi / lx))   # exp(i k x) of cos(k (x - c t)) turns at -k c
+    return m
 
 
 def tab_actuation(cases, cfg, w: Writer):
@@ -1389,21 +1403,29 @@ def tab_actuation(cases, cfg, w: Writer):
     if not ok:
         return "no actuation or snapshots/ww in a controlled case"
     rows = [[_label_cell(c), cell(m["source"]), c_num(m["rms"], ".4f"),
-             c_pct(m["kx0"]), c_num(m["kx0_standing"], ".2f"), c_pct(m["ky0"]), c_pct(m["box"]), c_pct(m["box_first"]), c_pct(m["box_second"]),
+             c_pct(m["kx0"]), c_num(m["r1_kx0"], "+.2f"), c_num(m["kx0_standing"], ".2f"),
+             c_pct(m["ky0"]), c_num(m["r1_ky0"], "+.2f"),
+             c_pct(m["box"]), c_pct(m["box_first"]), c_pct(m["box_second"]),
+             c_num(m["box_step"], "+.2f"),
+             cell("–", "--", "") if m["box_flips"] is None else cell(*(("yes", "yes", True) if m["box_flips"]
+                                                                     else ("no", "no", False))),
              c_num(m["c_box"], "+.2f"), c_num(m["box_standing"], ".2f")] for c, m in ok]
     Table("tab_actuation", "tab:actuation",
-          "Whether the wall actuation locks into a pattern set by the box: its rms, the shares of its variance "
-          "in its average over x (k_x = 0) and over y (k_y = 0) and in the box-length wave (k_y = 0, k_x = +-1; "
-          "over the window and its two halves), the box wave's phase speed c/U_b (> 0 downstream; only where "
-          f"it holds >= {100 * BOX_WAVE_MIN:.0f} % of the variance) and the standing fractions |<f>_t|^2 / "
-          "<|f|^2>_t of the x-average and of the box wave (1: a fixed pattern). Phase speeds and standing "
-          "fractions need every interval (actuation/*); from snapshots only the shares are given.",
-          ["case", "from", "w_w rms", "x-average", "standing", "y-average", "box wave", "1st half", "2nd half",
-           "c/U_b", "standing"],
-          ["case", "from", r"$w_w$ rms", r"$k_x=0$", "standing", r"$k_y=0$", "box wave", r"1st half",
-           r"2nd half", r"$c/U_b$", "standing"],
-          ["case", "source", "rms", "kx0_share", "kx0_standing", "ky0_share", "box_share", "box_share_first",
-           "box_share_second", "c_box", "box_standing"], rows).write(w)
+          "Whether the wall actuation locks into a pattern set by the box. For its average over x (k_x = 0) and "
+          "over y (k_y = 0): the share of the actuation's variance and the lag-1 correlation over the intervals "
+          "(-1: the pattern flips sign every interval). For the box-length wave (k_y = 0, k_x = +-1): its share "
+          "over the window and its two halves, its median phase step per interval (rad), whether it flips "
+          "sign from one interval to the next (step over pi/2), and the speed c/U_b (> 0 downstream) of the "
+          "wave or, where it flips, of its envelope (-1)^n w_w (only where it holds >= "
+          f"{100 * BOX_WAVE_MIN:.0f} % of the variance). Standing: |<f>_t|^2 / <|f|^2>_t (1: a fixed "
+          "pattern). All but the shares need every interval (actuation/*); from snapshots only the shares.",
+          ["case", "from", "w_w rms", "x-average", "lag-1", "standing", "y-average", "lag-1", "box wave",
+           "1st half", "2nd half", "step", "flips", "c/U_b", "standing"],
+          ["case", "from", r"$w_w$ rms", r"$k_x=0$", "lag-1", "standing", r"$k_y=0$", "lag-1", "box wave",
+           r"1st half", r"2nd half", "step", "flips", r"$c/U_b$", "standing"],
+          ["case", "source", "rms", "kx0_share", "kx0_lag1", "kx0_standing", "ky0_share", "ky0_lag1",
+           "box_share", "box_share_first", "box_share_second", "box_step", "box_flips", "c_box", "box_standing"],
+          rows).write(w)
 
 
 def fig_actuation_xt(cases, cfg, w: Writer):

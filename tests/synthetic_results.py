@@ -96,9 +96,10 @@ def one_sided_spectrum_2d(f: np.ndarray) -> np.ndarray:
     return E
 
 
-# case -> (share of the actuation's variance in the box-length wave, its phase speed, w_w rms): the
-# per-interval actuation record (a travelling wave for ES, a standing one for GRU-MARL)
-ACTUATION = {"gru_marl": (0.5, 0.0, 0.03), "es": (0.1, 0.6, 0.02)}
+# case -> (share of the actuation's variance in the box-length wave, its phase speed, w_w rms, its sign from
+# one interval to the next): the per-interval actuation record (a travelling wave for ES, a standing one
+# that flips sign every interval for GRU-MARL; opposition keeps only its snapshots)
+ACTUATION = {"gru_marl": (0.5, 0.0, 0.03, -1.0), "es": (0.1, 0.6, 0.02, 1.0)}
 
 
 def write_stats(path: str, case: str, seed: int = 0, tau_ref: float | None = None) -> dict:
@@ -205,12 +206,13 @@ def write_stats(path: str, case: str, seed: int = 0, tau_ref: float | None = Non
         f["snapshots/u"] = u
         f["snapshots/w"] = w
         if case in ACTUATION:   # every interval's wall field: a box-length wave of known share and speed
-            share, speed, rms = ACTUATION[case]
+            share, speed, rms, flip = ACTUATION[case]
             xs = LX * np.arange(NX) / NX
             ys = LY * np.arange(NY) / NY
             amp = np.sqrt(2.0 * share) * rms                       # 2 |c_1|^2 = amp^2 / 2 = share rms^2
             f["actuation/t"] = t
-            f["actuation/y_mean"] = amp * np.cos(2 * np.pi / LX * (xs[None] - speed * t[:, None]))
+            sign = flip ** np.arange(n)[:, None]
+            f["actuation/y_mean"] = sign * amp * np.cos(2 * np.pi / LX * (xs[None] - speed * t[:, None]))
             f["actuation/x_mean"] = np.broadcast_to(0.3 * rms * np.cos(2 * np.pi / LY * 2 * ys), (n, NY)).copy()
             f["actuation/var"] = np.full(n, rms**2)
     return root

@@ -300,18 +300,52 @@ def test_vs_paper_sets_every_paper_number_beside_ours(full):
     assert float(e["ours"]) == pytest.approx(-float(ext["es"]["wall_power"]), rel=1e-9)
 
 
-def test_tab_actuation_finds_the_box_wave_its_speed_and_whether_it_stands(full):
-    """The synthetic ES actuation holds 10 % of its variance in a box-length wave travelling at 0.6 U_b, the
-    GRU-MARL one 50 % in a standing one; opposition has only its snapshots (shares, no speed)."""
+def _actuation_case(y_mean, x_mean, var, t, lx=2 * np.pi):
+    data = {"actuation/y_mean": y_mean, "actuation/x_mean": x_mean, "actuation/var": var, "actuation/t": t}
+    return an.Case("es", "ES", "k", "-", dict(Lx=lx), data, {})
+
+
+def test_actuation_scale_tells_standing_travelling_and_flipping_waves():
+    """A box-length wave of known share: standing, travelling at c = 0.3 (sampled every 0.5), and flipping
+    sign every interval while its envelope drifts upstream at 0.2 (phase step pi - 0.1)."""
+    n, nx, ny, rms = 40, 32, 8, 0.02
+    t = 0.5 * np.arange(n) + 0.25
+    x = 2 * np.pi * np.arange(nx) / nx
+    amp = np.sqrt(2 * 0.25) * rms                       # 25 % of the variance
+    xm = np.tile(0.1 * rms * np.cos(2 * np.pi * np.arange(ny) / ny), (n, 1))
+    var = np.full(n, rms**2)
+    standing = an.actuation_scale(_actuation_case(np.tile(amp * np.cos(x), (n, 1)), xm, var, t))
+    assert standing["box"] == pytest.approx(0.25) and standing["box_standing"] == pytest.approx(1.0)
+    assert standing["c_box"] == pytest.approx(0.0, abs=1e-12) and standing["r1_ky0"] == pytest.approx(1.0)
+    assert standing["kx0"] == pytest.approx(0.01 / 2) and standing["kx0_standing"] == pytest.approx(1.0)
+    moving = an.actuation_scale(_actuation_case(amp * np.cos(x[None] - 0.3 * t[:, None]), xm, var, t))
+    assert moving["c_box"] == pytest.approx(0.3, rel=1e-9) and moving["box_standing"] < 0.05
+    assert moving["box_step"] == pytest.approx(-0.15, rel=1e-9)   # -k c dt with k = 1
+    flip = (-1.0) ** np.arange(n)[:, None] * amp * np.cos(x[None] + 0.2 * t[:, None])   # envelope at c = -0.2
+    flipping = an.actuation_scale(_actuation_case(flip, xm, var, t))
+    assert flipping["box"] == pytest.approx(0.25) and flipping["box_flips"] and not moving["box_flips"]
+    assert flipping["c_box"] == pytest.approx(-0.2, rel=1e-9)
+    assert abs(flipping["box_step"]) == pytest.approx(np.pi - 0.1) and flipping["r1_ky0"] == pytest.approx(-np.cos(0.1))
+    assert flipping["box_standing"] < 0.01
+    # from snapshots only the shares
+    snaps = an.Case("es", "ES", "k", "-", {}, {"snapshots/ww": np.stack([amp * np.cos(x)[None].repeat(ny, 0)] * 2)}, {})
+    m = an.actuation_scale(snaps)
+    assert m["source"] == "2 snapshots" and m["box"] == pytest.approx(1.0) and m["box_flips"] is None
+    assert np.isnan(m["c_box"]) and np.isnan(m["r1_ky0"])
+
+
+def test_tab_actuation_rows_are_actuation_scale_of_each_case(full):
+    """tab_actuation.csv: the synthetic ES wave travels at 0.6 U_b with 10 % of the variance; the GRU-MARL one
+    flips sign every interval in place; opposition has only its snapshots."""
     folder, _ = full
     rows = {r["case"]: r for r in read_csv(folder / "tables" / "tab_actuation.csv")}
     es, gru, opp = rows["es"], rows["gru_marl"], rows["opposition"]
     assert float(es["box_share"]) == pytest.approx(0.1, rel=1e-9)
     assert float(es["c_box"]) == pytest.approx(0.6, rel=1e-9) and float(es["box_standing"]) < 0.05
-    assert float(gru["box_share"]) == pytest.approx(0.5, rel=1e-9)
-    assert float(gru["c_box"]) == pytest.approx(0.0, abs=1e-9) and float(gru["box_standing"]) == pytest.approx(1.0)
+    assert float(gru["box_share"]) == pytest.approx(0.5, rel=1e-9) and gru["box_flips"] == "True"
+    assert float(gru["c_box"]) == pytest.approx(0.0, abs=1e-9) and es["box_flips"] == "False"
+    assert float(gru["ky0_lag1"]) < -0.9 and float(gru["kx0_lag1"]) == pytest.approx(1.0)
     assert float(gru["kx0_share"]) == pytest.approx(0.3**2 / 2, rel=1e-9)
-    assert float(gru["kx0_standing"]) == pytest.approx(1.0)
     assert opp["source"].endswith("snapshots") and opp["c_box"] == "" and float(opp["box_share"]) >= 0
     assert "noctrl" not in rows
 
