@@ -705,3 +705,25 @@ def test_repack_stats_keeps_every_value_and_compresses(tmp_path):
         assert np.isnan(h["policy_map/mean_action"][()]).all() and h["pdf"].attrs["note"] == "density"
     p = warm_runs.run(cmd + [str(tmp_path / "none.h5")])
     assert p.returncode != 0 and p.stderr.strip().count("\n") == 0 and "no file" in p.stderr
+
+
+def test_frozen_flow_actions_measures_the_controller_alone(inputs, tmp_path):
+    """benchmarks/frozen_flow_actions.py: a controller fed one sensed plane again and again; its lag-1
+    correlation is +1 for a pattern that persists and -1 for one that flips; a missing snapshot is a
+    one-line error."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "benchmarks"))
+    import frozen_flow_actions as F
+    x = np.cos(np.linspace(0, 2 * np.pi, 16, endpoint=False))
+    assert F.lag1(np.stack([x] * 5)) == pytest.approx(1.0)
+    assert F.lag1(np.stack([(-1) ** n * x for n in range(5)])) == pytest.approx(-1.0)
+    rng = np.random.default_rng(0)
+    stats = tmp_path / "stats_es.h5"
+    with h5py.File(stats, "w") as f:
+        f["snapshots/u"], f["snapshots/w"] = 0.1 * rng.standard_normal((2, 16, 16)), 0.05 * rng.standard_normal((2, 16, 16))
+    out = tmp_path / "frozen.json"
+    assert F.main([str(stats), str(inputs / "es.pt"), "--calls", "6", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["snapshot"] for r in rows] == [0, 1] and all(-1 <= r["lag1_actions"] <= 1 for r in rows)
+    assert F.main([str(stats), str(inputs / "es.pt"), "--snapshot", "5"]) == 2
