@@ -1319,19 +1319,6 @@ def _profile_shear_excess(c):
     return cf_from_wall_shear(c.data["grid/zc"], c.data["profiles/U"], c.nu, u_b) / (2.0 * c.u_tau**2 / u_b**2) - 1.0
 
 
-def actuation_shares(ww):
-    """Shares of the wall actuation's variance, from snapshots ww (n, Ny, Nx), in its spanwise-uniform
-    streamwise waves (k_y = 0) and in the box-length one among them (k_y = 0, |k_x| = 1): the large-scale
-    pattern set by the box that the paper's Appendix A reports for the unregularised search."""
-    ww = np.asarray(ww, dtype=float)
-    ww = ww - ww.mean(axis=(-2, -1), keepdims=True)
-    E = (np.abs(np.fft.fft2(ww)) ** 2).sum(axis=0)   # (ky, kx), summed over the snapshots
-    tot = E.sum()
-    if not tot > 0:
-        return float("nan"), float("nan")
-    return float(E[0].sum() / tot), float((E[0, 1] + E[0, -1]) / tot)
-
-
 BOX_WAVE_MIN = 0.02   # below this share of the variance the box wave's phase is noise: no phase speed
 
 
@@ -1490,15 +1477,15 @@ def tab_unreg(cases, es, cfg, w: Writer):
         # balance (2 u_tau^2, from dp/dx) is the other reading, the one tab_fik_check gives
         [cell("mean-profile wall shear / balance - 1")] + [c_pct(_profile_shear_excess(c), 1) for c, _ in runs],
     ]
-    shares = [actuation_shares(c.data["snapshots/ww"]) if "snapshots/ww" in c.data else (float("nan"),) * 2
-              for c, _ in runs]
-    n_snap = sorted({int(np.shape(c.data["snapshots/ww"])[0]) for c, _ in runs if "snapshots/ww" in c.data})
+    # the pattern set by the box that the paper's Appendix A reports for the unregularised search
+    scale = [actuation_scale(c) or dict(ky0=float("nan"), box=float("nan"), source=None) for c, _ in runs]
     rows += [
-        [cell("w_w variance in k_y = 0 waves", r"$w_w$ variance in $k_y=0$ waves")] + [c_pct(x[0]) for x in shares],
+        [cell("w_w variance in k_y = 0 waves", r"$w_w$ variance in $k_y=0$ waves")] + [c_pct(m["ky0"]) for m in scale],
         [cell("w_w variance in the box-length wave (k_y = 0, k_x = ±1)",
-              r"$w_w$ variance in the box-length wave ($k_y=0$, $k_x=\pm1$)")] + [c_pct(x[1]) for x in shares],
+              r"$w_w$ variance in the box-length wave ($k_y=0$, $k_x=\pm1$)")] + [c_pct(m["box"]) for m in scale],
     ]
-    snap = f"; the w_w shares from {' and '.join(map(str, n_snap))} wall snapshots" if n_snap else ""
+    src = " and ".join(dict.fromkeys(m["source"] for m in scale if m["source"]))
+    snap = f"; the w_w shares from {src}" if src else ""
     wtxt = " and ".join(f"{x:.0f}" for x in dict.fromkeys(win) if np.isfinite(x)) or "?"
     Table("tab_unreg", "tab:unreg",
           f"The selected candidate of each search, evaluated over {wtxt} time units on the same domain "

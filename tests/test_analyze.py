@@ -159,21 +159,24 @@ def test_premultiplied_spectrum_and_wavelength():
     assert an.wavelength_plus(k[1], 0.05, 1e-3)[()] == pytest.approx(4.0 * 50)
 
 
-def test_actuation_shares_of_known_patterns():
-    """A spanwise-uniform box-length wave is all k_y = 0 and all |k_x| = 1; a spanwise pattern has none; an
-    equal mix of the two halves both shares; a plane mean is left out."""
+def test_actuation_shares_of_known_patterns_from_snapshots():
+    """A spanwise-uniform box-length wave is all k_y = 0 and all k_x = +-1; a spanwise pattern has none; an
+    equal mix of the two halves both shares; a plane mean is left out; no actuation gives None."""
     ny, nx = 16, 32
     x = 2 * np.pi * np.arange(nx) / nx
     y = 2 * np.pi * np.arange(ny) / ny
     X, Y = np.meshgrid(x, y)   # (Ny, Nx)
-    wave = np.cos(X + 0.3)[None] + 0.7   # travelling-wave snapshot with an offset
-    assert an.actuation_shares(wave) == pytest.approx((1.0, 1.0))
+
+    def shares(ww):
+        m = an.actuation_scale(an.Case("es", "ES", "k", "-", {}, {"snapshots/ww": ww}, {}))
+        return None if m is None else (m["ky0"], m["box"])
+    wave = np.cos(X + 0.3)[None] + 0.7   # a wave snapshot with an offset
+    assert shares(wave) == pytest.approx((1.0, 1.0))
     span = np.cos(3 * Y)[None]
-    assert an.actuation_shares(span) == pytest.approx((0.0, 0.0), abs=1e-12)
-    assert an.actuation_shares(np.stack([wave[0], span[0]])) == pytest.approx((0.5, 0.5))
-    short = np.cos(4 * X)[None]
-    assert an.actuation_shares(short) == pytest.approx((1.0, 0.0), abs=1e-12)
-    assert all(np.isnan(an.actuation_shares(np.zeros((2, ny, nx)))))
+    assert shares(span) == pytest.approx((0.0, 0.0), abs=1e-12)
+    assert shares(np.stack([wave[0], span[0]])) == pytest.approx((0.5, 0.5))
+    assert shares(np.cos(4 * X)[None]) == pytest.approx((1.0, 0.0), abs=1e-12)
+    assert shares(np.zeros((2, ny, nx))) is None
 
 
 def test_es_log_tolerates_unfinished_last_line(tmp_path, capsys):
@@ -369,8 +372,8 @@ def test_tab_unreg_sets_both_searches_side_by_side(full):
     ratio = float(chk["es"]["cf_wall_shear"]) / float(chk["es"]["cf"])
     assert float(rows["mean-profile wall shear / balance - 1"]["regularised"]) == pytest.approx(ratio - 1, abs=1e-9)
     # the wall actuation's large-scale share, from each case's wall snapshots
-    with h5py.File(folder / "unreg" / "stats_es.h5", "r") as f:
-        ky0, box = an.actuation_shares(f["snapshots/ww"][()])
+    m = an.actuation_scale(an.load_stats(folder / "unreg" / "stats_es.h5", "es"))
+    ky0, box = m["ky0"], m["box"]
     assert float(rows["w_w variance in k_y = 0 waves"]["unregularised"]) == pytest.approx(ky0)
     box_row = rows["w_w variance in the box-length wave (k_y = 0, k_x = ±1)"]
     assert float(box_row["unregularised"]) == pytest.approx(box)
