@@ -727,3 +727,29 @@ def test_frozen_flow_actions_measures_the_controller_alone(inputs, tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert [r["snapshot"] for r in rows] == [0, 1] and all(-1 <= r["lag1_actions"] <= 1 for r in rows)
     assert F.main([str(stats), str(inputs / "es.pt"), "--snapshot", "5"]) == 2
+
+
+def test_actuation_vs_drag_correlates_the_drag_with_the_box_wave(tmp_path):
+    """benchmarks/actuation_vs_drag.py: a run whose drag falls as its box-length wave grows, and whose other
+    actuation stays level, gives corr(DR, wave variance) = +1 and the DR of the high-share intervals; a case
+    without actuation/* is a one-line error."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "benchmarks"))
+    import actuation_vs_drag as AV
+    n, nx = 120, 16
+    amp = 0.02 * (1 + np.sin(np.linspace(0, 3 * np.pi, n)))          # the wave's amplitude over the run
+    x = 2 * np.pi * np.arange(nx) / nx
+    ym = amp[:, None] * np.cos(x)[None]
+    var = amp**2 / 2 + 1e-4                                          # the wave plus a level rest
+    dp = -0.004 * (1 - 0.1 - 200 * amp**2 / 2)                        # DR rises with the wave's variance
+    for name, p in (("noctrl", np.full(n, -0.004)), ("es", dp)):
+        with h5py.File(tmp_path / f"stats_{name}.h5", "w") as f:
+            f["timeseries/dpdx"] = p
+            if name == "es":
+                f["actuation/y_mean"], f["actuation/var"] = ym, var
+    r = AV.run_row(str(tmp_path), "es", 1, 0)
+    assert r["corr_box"] == pytest.approx(1.0) and r["corr_share"] > 0.8
+    share = amp**2 / 2 / var
+    assert r["dr_share_above_0p3"] == pytest.approx(float((1 - dp / -0.004)[share > 0.3].mean()))
+    assert AV.main([str(tmp_path), "--case", "noctrl"]) == 2
