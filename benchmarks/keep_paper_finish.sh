@@ -11,7 +11,11 @@
 #   into PARTS/<part>/ (part es also gets window_vs_whole.json, benchmarks/window_dr.py). Once both parts are
 #   kept, benchmarks/merge_eval.py joins them into RUNDIR
 #   (runs/eval_paper), its summary.json and tab_dr.md go to results/paper/eval/, and analyze.py writes
-#   results/paper/eval/{figures,tables}.
+#   results/paper/eval/{figures,tables} for the four flows (and, when part gru ran Appendix A's candidate,
+#   its 500 t.u. tables beside the deployed ES one in results/paper/eval/unreg500/). A part from another
+#   field than the merged record's first moves that record to results/paper/eval/field_<sha8>/. The parts
+#   merge only when both average the plane over the hold and both keep the per-interval actuation record,
+#   or neither.
 set -euo pipefail
 SRC=${1:?usage: keep_paper_finish.sh FOLDER}; EV=${EV:-results/paper/eval}; RUNDIR=${RUNDIR:-runs/eval_paper}
 PARTS=${PARTS:-$EV/parts}
