@@ -1322,13 +1322,21 @@ def _profile_shear_excess(c):
 BOX_WAVE_MIN = 0.02   # below this share of the variance the box wave's phase is noise: no phase speed
 
 
-def _lag1(f):
-    """Lag-1 correlation over the intervals of a pattern series f (n, N) about its plane mean: +1 a pattern
-    that persists, -1 one that changes sign every interval."""
+def lag1(f):
+    """Lag-1 correlation over the intervals of a pattern series f (n, ...), each pattern about its own mean:
+    +1 a pattern that persists, -1 one that changes sign every interval."""
+    f = np.asarray(f, float).reshape(len(f), -1)
     f = f - f.mean(-1, keepdims=True)
     a, b = f[1:], f[:-1]
     den = np.sqrt((a**2).sum() * (b**2).sum())
     return float((a * b).sum() / den) if len(f) > 1 and den > 0 else float("nan")
+
+
+def box_mode(y_mean):
+    """The box-length Fourier coefficient (k_x = 1) of each y-averaged wall field y_mean (n, Nx), about its
+    mean; 2 |c_1|^2 is the variance the wave k_x = +-1 carries."""
+    ym = np.asarray(y_mean, float)
+    return np.fft.fft(ym - ym.mean(-1, keepdims=True), axis=-1)[:, 1] / ym.shape[-1]
 
 
 def actuation_scale(c):
@@ -1361,7 +1369,7 @@ def actuation_scale(c):
         return None
     ym = ym - ym.mean(-1, keepdims=True)
     xm = xm - xm.mean(-1, keepdims=True)
-    c1 = np.fft.fft(ym, axis=-1)[:, 1] / ym.shape[-1]
+    c1 = box_mode(ym)
     box_t = 2.0 * np.abs(c1) ** 2
     h = len(var) // 2
     share = lambda sl: float(box_t[sl].sum() / var[sl].sum()) if var[sl].sum() > 0 else nan  # noqa: E731
@@ -1372,7 +1380,7 @@ def actuation_scale(c):
              t=t, box_t=box_t / np.where(var > 0, var, np.nan))
     if t is None:   # snapshots far apart: shares only
         return m
-    m.update(r1_kx0=_lag1(xm), r1_ky0=_lag1(ym),
+    m.update(r1_kx0=lag1(xm), r1_ky0=lag1(ym),
              kx0_standing=float((xm.mean(0) ** 2).mean() / max((xm**2).mean(), 1e-300)),
              box_standing=float(np.abs(c1.mean()) ** 2 / max(np.mean(np.abs(c1) ** 2), 1e-300)))
     if len(t) > 2:

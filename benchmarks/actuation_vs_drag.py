@@ -14,6 +14,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import solver as S  # noqa: E402
+from analyze import box_mode  # noqa: E402  (the wave of tab_actuation)
 
 
 def smooth(x, n):
@@ -28,8 +29,7 @@ def run_row(folder, case, n_smooth, skip):
         if "actuation/y_mean" not in f:
             raise ValueError(f"{folder}: stats_{case}.h5 has no actuation/* (evaluate.py keeps it since it exists)")
         dp, ym, var = f["timeseries/dpdx"][()], f["actuation/y_mean"][()], f["actuation/var"][()]
-    ym = ym - ym.mean(-1, keepdims=True)
-    box = 2.0 * np.abs(np.fft.fft(ym, axis=-1)[:, 1] / ym.shape[-1]) ** 2
+    box = 2.0 * np.abs(box_mode(ym)) ** 2
     dr = 1.0 - dp / ref
     share = box / np.where(var > 0, var, np.nan)
     s = [smooth(x[skip:], n_smooth) for x in (dr, box, var - box, share)]

@@ -109,14 +109,15 @@ part_done() {   # finished on this machine (its files came back with that call),
   { [ -f "$s" ] && [ ! -f "runs/eval_$1/checkpoint.pt" ]; } || s=$EVKEEP/$1/summary.json
   [ -f "$s" ] || return 1
   # a part whose plane statistics were taken at the sensing instants only (before evaluate.py averaged
-  # them over the actuation hold: no pdf/quadrant_sensed) runs again
-  python -c "import os, sys, evaluate as E; sys.exit(0 if E.phase_averaged(os.path.dirname(sys.argv[1])) else 1)" "$s" \
-    || { echo "evaluation part $1 predates the phase-averaged plane statistics: it runs again"; return 1; }
-  # likewise a part without every interval's wall field (actuation/*: is the actuation a wave set by the box?)
-  if [ "${ACTUATION:-1}" = 1 ]; then
-    python -c "import os, sys, evaluate as E; sys.exit(0 if E.actuation_recorded(os.path.dirname(sys.argv[1])) else 1)" "$s" \
-      || { echo "evaluation part $1 predates the per-interval actuation record: it runs again"; return 1; }
-  fi
+  # them over the actuation hold: no pdf/quadrant_sensed) runs again; likewise (ACTUATION=1) one without
+  # every interval's wall field (actuation/*: is the actuation a wave set by the box?). One process, one import
+  local why
+  why=$(python -c "import os, sys, evaluate as E
+d = os.path.dirname(sys.argv[1])
+if not E.phase_averaged(d): print('predates the phase-averaged plane statistics')
+elif sys.argv[2] == '1' and not E.actuation_recorded(d): print('predates the per-interval actuation record')" \
+    "$s" "${ACTUATION:-1}") || why="could not be read"
+  [ -z "$why" ] || { echo "evaluation part $1 $why: it runs again"; return 1; }
   # part gru also runs the unregularised search's candidate over 500 t.u. when its policy is there
   if [ "$1" = gru ] && [ -n "$UNREG_POL" ]; then
     python -c "import json, sys; sys.exit(0 if 'es_unreg' in json.load(open(sys.argv[1]))['cases'] else 1)" "$s" \

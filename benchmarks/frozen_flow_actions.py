@@ -19,14 +19,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import policy as P  # noqa: E402
 import solver as S  # noqa: E402
-
-
-def lag1(f):
-    """Lag-1 correlation over the calls of a series of patterns f (n, ...), each about its own mean."""
-    f = f.reshape(len(f), -1)
-    f = f - f.mean(-1, keepdims=True)
-    a, b = f[1:], f[:-1]
-    return float((a * b).sum() / np.sqrt((a**2).sum() * (b**2).sum()))
+from analyze import lag1  # noqa: E402  (the lag-1 correlation of tab_actuation)
 
 
 def frozen_run(net, u, w, calls, reset_every):
