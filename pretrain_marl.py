@@ -1399,12 +1399,11 @@ def train(args, cfg, device, ckpt):
     save_checkpoint(ckpt_path, args, state, learner, rng)   # before the final evaluation, whose draws
     if args.save_buffer:                                     # a resumed run must not see
         save_buffer(buf_path, buffer, buffer_stamp(args, state))
-    plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
     ev = None
     if not stopped:
         ev = evaluate_actor(flow, ctrl, bank, rng, args, state, log_path)
         keep_best(ev, learner, args, cfg, state, run_dir, final=True)
-        plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))
+    plot_curve(state["history"], os.path.join(run_dir, "training_curve.png"))   # once, with the final evaluation
     stage = "marl-pretrain" if args.episodes else "opposition-imitation"
     if args.episodes and args.imitate_opposition:
         stage += ", warm-started by opposition imitation"
