@@ -28,7 +28,8 @@ table is also printed to stdout as Markdown; all files written atomically, temp 
                              (each spectrum's title gives its plane: z/H and z+)
     figures/smooth_actions   distribution of the raw per-patch decisions of the learnt controllers
     figures/actuation_xt     the wall actuation averaged over y against x and t, one panel per controlled
-                             case, and the share of its variance in the box-length wave against t
+                             case (times (-1)^n, its envelope, where the box wave flips sign every
+                             interval n), and the share of its variance in the box-length wave against t
     tables/tab_dr            DR, u_tau, Re_tau_eff (the paper's table)
     tables/tab_dr_extended   + DR standard error, net saving, W_w, P_p, momentum residual, actuation
     tables/tab_decomp        FIK fractions viscous / buffer / log+ and the Renard-Deck turbulent fraction
@@ -1431,20 +1432,27 @@ def fig_actuation_xt(cases, cfg, w: Writer):
     gs = fig.add_gridspec(2, len(ok), height_ratios=(3.0, 1.2))
     lim = max(np.percentile(np.abs(c.data["actuation/y_mean"]), 99.5) for c in ok) or 1.0
     im = None
+    scale = {c.name: actuation_scale(c) for c in ok}
     for i, c in enumerate(ok):
         ax = fig.add_subplot(gs[0, i])
         t = np.asarray(c.data["actuation/t"], float)
-        im = ax.imshow(np.asarray(c.data["actuation/y_mean"], float), origin="lower", aspect="auto",
+        ym = np.asarray(c.data["actuation/y_mean"], float)
+        # a pattern that flips sign every interval is drawn as its envelope (-1)^n <w_w>_y: drawn raw, a
+        # thousand rows of alternating sign alias into stripes that are not there
+        flips = bool(scale[c.name] and scale[c.name]["box_flips"])
+        if flips:
+            ym = ym * (-1.0) ** np.arange(len(ym))[:, None]
+        im = ax.imshow(ym, origin="lower", aspect="auto",
                        extent=(0, float(c.a("Lx", 1.0)), t[0], t[-1]), cmap="RdBu_r", vmin=-lim, vmax=lim,
                        interpolation="nearest")
-        ax.set_title(c.label, fontsize=8, color=c.color)
+        ax.set_title(c.label + (r" $\times(-1)^n$" if flips else ""), fontsize=8, color=c.color)
         ax.set_xlabel("$x/H$")
         if i == 0:
             ax.set_ylabel("$t$ (convective units)")
     fig.colorbar(im, ax=fig.axes, orientation="vertical", shrink=0.6, label=r"$\langle w_w\rangle_y$ (code units)")
     ax = fig.add_subplot(gs[1, :])
     for c in ok:
-        m = actuation_scale(c)
+        m = scale[c.name]
         ax.plot(m["t"], m["box_t"], color=c.color, ls=c.ls, lw=0.8, label=c.label)
     ax.set_xlabel("$t$")
     ax.set_ylabel("box-length wave\nshare of the variance", fontsize=7)
