@@ -1424,6 +1424,15 @@ def tab_actuation(cases, cfg, w: Writer):
           rows).write(w)
 
 
+def actuation_xt(c, m):
+    """The x-t field figures/actuation_xt draws for case c (actuation/y_mean, one row an interval) and whether
+    it is the envelope: where the box wave flips sign every interval (m = actuation_scale(c)), row n times
+    (-1)^n; drawn raw, a thousand rows of alternating sign alias into stripes that are not there."""
+    ym = np.asarray(c.data["actuation/y_mean"], float)
+    flips = bool(m and m["box_flips"])
+    return (ym * (-1.0) ** np.arange(len(ym))[:, None] if flips else ym), flips
+
+
 def fig_actuation_xt(cases, cfg, w: Writer):
     ok = [c for c in cases.values() if c.name != "noctrl" and "actuation/y_mean" in c.data]
     if not ok:
@@ -1436,12 +1445,7 @@ def fig_actuation_xt(cases, cfg, w: Writer):
     for i, c in enumerate(ok):
         ax = fig.add_subplot(gs[0, i])
         t = np.asarray(c.data["actuation/t"], float)
-        ym = np.asarray(c.data["actuation/y_mean"], float)
-        # a pattern that flips sign every interval is drawn as its envelope (-1)^n <w_w>_y: drawn raw, a
-        # thousand rows of alternating sign alias into stripes that are not there
-        flips = bool(scale[c.name] and scale[c.name]["box_flips"])
-        if flips:
-            ym = ym * (-1.0) ** np.arange(len(ym))[:, None]
+        ym, flips = actuation_xt(c, scale[c.name])
         im = ax.imshow(ym, origin="lower", aspect="auto",
                        extent=(0, float(c.a("Lx", 1.0)), t[0], t[-1]), cmap="RdBu_r", vmin=-lim, vmax=lim,
                        interpolation="nearest")

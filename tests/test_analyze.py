@@ -330,6 +330,11 @@ def test_actuation_scale_tells_standing_travelling_and_flipping_waves():
     assert flipping["c_box"] == pytest.approx(-0.2, rel=1e-9)
     assert abs(flipping["box_step"]) == pytest.approx(np.pi - 0.1) and flipping["r1_ky0"] == pytest.approx(-np.cos(0.1))
     assert flipping["box_standing"] < 0.01
+    # the x-t figure draws the flipping wave as its envelope, the travelling one as it is
+    drawn, env = an.actuation_xt(_actuation_case(flip, xm, var, t), flipping)
+    assert env and np.allclose(drawn, amp * np.cos(x[None] + 0.2 * t[:, None]), rtol=0, atol=1e-15)
+    drawn, env = an.actuation_xt(_actuation_case(amp * np.cos(x[None] - 0.3 * t[:, None]), xm, var, t), moving)
+    assert not env and np.allclose(drawn, amp * np.cos(x[None] - 0.3 * t[:, None]), rtol=0, atol=0)
     # from snapshots only the shares
     snaps = an.Case("es", "ES", "k", "-", {}, {"snapshots/ww": np.stack([amp * np.cos(x)[None].repeat(ny, 0)] * 2)}, {})
     m = an.actuation_scale(snaps)
