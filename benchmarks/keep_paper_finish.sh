@@ -106,9 +106,12 @@ python -c "import sys, evaluate as E; sys.exit(E.actuation_recorded(sys.argv[1])
 python benchmarks/merge_eval.py "$PARTS/es" "$PARTS/gru" --out "$RUNDIR" --allow-other-fields > "$EV/merge.log" 2>&1 \
   || { echo "merge_eval.py failed: $EV/merge.log" >&2; exit 1; }
 install -m 644 "$RUNDIR/summary.json" "$RUNDIR/tab_dr.md" "$EV/"
-# the merged record's field: part es brings its record when the machine made the field in that call
+# the merged record's field: its record from the part whose call made the field
+merged=$(field_of "$EV/summary.json")
 for part in es gru; do
-  [ -f "$PARTS/$part/paper_field.json" ] && [ "$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['sha256'])"     "$PARTS/$part/paper_field.json")" = "$(field_of "$EV/summary.json")" ] && { install -m 644 "$PARTS/$part/paper_field.json" "$EV/"; break; }
+  f=$PARTS/$part/paper_field.json
+  [ -f "$f" ] && [ "$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['sha256'])" "$f")" = "$merged" ] \
+    && { install -m 644 "$f" "$EV/"; break; }
 done
 for f in es_log.jsonl es_summary.json; do   # analyze.py's refinement curve
   [ -f "$KEEP/$f" ] && install -m 644 "$KEEP/$f" "$RUNDIR/"
