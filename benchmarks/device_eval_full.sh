@@ -8,6 +8,8 @@
 #   TIMING=1 bash benchmarks/device_eval_full.sh   # random-init policies stand in for both (the cost
 #        # does not depend on the weights)
 #   CASES=noctrl,gru_marl RUN=eval_gru R=runs/part_out bash ...   # a part (benchmarks/merge_eval.py joins parts)
+#   FIELD_SEED=1 INIT=runs/fields/paper_field_s1.h5 CASES=noctrl,gru_marl,es RUN=eval_s1 EXTRA=--overwrite \
+#     DEADLINE=... bash ...   # a further independent start: a field made with other noise (~200 s + ~250 s)
 # Resumable: a device command lasts at most 10 minutes, so each call runs until DEADLINE (or STOP
 # seconds), checkpoints (SIGTERM from timeout), and the next call continues with the same command
 # on the same warm machine (the checkpoint is too large to carry back).
