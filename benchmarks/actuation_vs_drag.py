@@ -1,7 +1,8 @@
 """How the drag moves with the box-length wave of the wall actuation over a run: the correlation, over the
 actuation intervals, of the drag reduction with the variance of the wave (k_y = 0, k_x = +-1), with the
 variance of the rest of the actuation, and with the wave's share; each series smoothed over --smooth intervals
-first, the first --skip intervals left out. One row per run folder (evaluate.py's, with actuation/*).
+first, the first --skip intervals left out (of the DR where the share is high or low, too). One row per run
+folder (evaluate.py's, with actuation/*).
 
     python benchmarks/actuation_vs_drag.py runs/mfu4_act_m0 runs/mfu3_act_m1 --case es --out es.json
 """
@@ -30,9 +31,10 @@ def run_row(folder, case, n_smooth, skip):
             raise ValueError(f"{folder}: stats_{case}.h5 has no actuation/* (evaluate.py keeps it since it exists)")
         dp, ym, var = f["timeseries/dpdx"][()], f["actuation/y_mean"][()], f["actuation/var"][()]
     box = 2.0 * np.abs(box_mode(ym)) ** 2
-    dr = 1.0 - dp / ref
-    share = box / np.where(var > 0, var, np.nan)
-    s = [smooth(x[skip:], n_smooth) for x in (dr, box, var - box, share)]
+    # the start-up is left out of every measure: the correlations and the DR conditioned on the share
+    dr, box, rest = (1.0 - dp / ref)[skip:], box[skip:], (var - box)[skip:]
+    share = box / np.where(var[skip:] > 0, var[skip:], np.nan)
+    s = [smooth(x, n_smooth) for x in (dr, box, rest, share)]
     corr = lambda a, b: float(np.corrcoef(a, b)[0, 1])  # noqa: E731
     return dict(folder=folder, case=case, corr_box=corr(s[0], s[1]), corr_rest=corr(s[0], s[2]),
                 corr_share=corr(s[0], s[3]), dr_share_above_0p3=float(dr[share > 0.3].mean()) if (share > 0.3).any() else None,

@@ -752,4 +752,7 @@ def test_actuation_vs_drag_correlates_the_drag_with_the_box_wave(tmp_path):
     assert r["corr_box"] == pytest.approx(1.0) and r["corr_share"] > 0.8
     share = amp**2 / 2 / var
     assert r["dr_share_above_0p3"] == pytest.approx(float((1 - dp / -0.004)[share > 0.3].mean()))
+    skipped = AV.run_row(str(tmp_path), "es", 1, 30)   # the start-up is out of the conditioned DR too
+    assert skipped["dr_share_above_0p3"] == pytest.approx(float((1 - dp / -0.004)[30:][share[30:] > 0.3].mean()))
+    assert skipped["n_above"] == int((share[30:] > 0.3).sum()) < r["n_above"]
     assert AV.main([str(tmp_path), "--case", "noctrl"]) == 2
